@@ -1,0 +1,64 @@
+# Shared by mambaglue_sift.yaml and lightglue_sift.yaml: the same data, steps, seed and model
+# size, so that the two presets are compared on equal terms.
+seed: 0
+cache_dir: runs/cache
+cache_shards: 2
+model:
+  features: sift
+  descriptor_dim: 128
+  n_layers: 5
+  num_heads: 4
+data:
+  homography:
+    photo_dirs: [/usr/share/backgrounds, /usr/share/wallpapers]
+    val_percent: 20
+    max_side: 1280
+    min_photo_keypoints: 400
+    image_size: [640, 480]
+    min_scale: 0.5
+    max_angle: 25
+    perspective: 0.12
+    night_probability: 0.3
+    max_keypoints: 512
+    positive_threshold: 3.0
+    negative_threshold: 5.0
+    min_matches: 16
+    train_pairs: 2000
+    val_pairs: 200
+  scenes:
+    scene_seeds: [101, 102, 103, 104, 105, 106, 107, 108]
+    val_scene_seeds: [201, 202]
+    image_size: [640, 480]
+    focal: 525.0
+    night_probability: 0.4
+    max_keypoints: 512
+    positive_threshold: 3.0
+    negative_threshold: 5.0
+    min_matches: 16
+    train_pairs: 800
+    val_pairs: 100
+stages:
+  - name: matching
+    loss: matching
+    data: homography
+    steps: 1200
+    batch_size: 4
+    lr: 3.0e-4
+    warmup: 100
+  - name: scenes
+    loss: matching
+    data: scenes
+    steps: 300
+    batch_size: 4
+    lr: 1.0e-4
+    warmup: 0
+  - name: confidence
+    loss: confidence
+    data: homography
+    steps: 200
+    batch_size: 4
+    lr: 1.0e-3
+    warmup: 0
+validate_every: 200
+checkpoint_every: 50
+precision: bf16

@@ -1,0 +1,191 @@
+"""Step: images -> local features file (`feats-<name>.h5`, the layout of formats.md).
+
+Presets (`confs`) come from `configs/extractors/*.yaml`:
+`{"output": "feats-sift", "model": {"name": "sift", ...}, "preprocessing": {...}}`.
+Keypoints are detected on the image resized to `resize_max` and stored in ORIGINAL pixels.
+"""
+
+from __future__ import annotations
+
+import argparse
+import logging
+from pathlib import Path
+
+import cv2
+import numpy as np
+from tqdm import tqdm
+
+from . import io
+from .extractors import EXTRACTORS
+from .presets import load_presets, merge, resolve
+
+logger = logging.getLogger(__name__)
+
+confs = load_presets("extractors")
+
+default_preprocessing = {"grayscale": True, "resize_max": None, "resize_force": False}
+
+IMAGE_EXTENSIONS = (".jpg", ".jpeg", ".png", ".ppm", ".pgm", ".bmp", ".tif", ".tiff", ".webp")
+
+
+def list_image_names(image_dir: Path) -> list[str]:
+    """Image names (paths relative to `image_dir`, '/'-separated) of all images below it."""
+    if not image_dir.is_dir():
+        raise FileNotFoundError(f"Image folder not found: {image_dir}")
+    names = sorted(
+        p.relative_to(image_dir).as_posix()
+        for p in image_dir.rglob("*")
+        if p.suffix.lower() in IMAGE_EXTENSIONS and p.is_file()
+    )
+    if not names:
+        raise ValueError(f"No images ({', '.join(IMAGE_EXTENSIONS)}) found in {image_dir}")
+    return names
+
+
+def _names_from(image_list: list[str] | str | Path) -> list[str]:
+    if isinstance(image_list, (str, Path)):
+        path = Path(image_list)
+        if not path.exists():
+            raise FileNotFoundError(f"Image list not found: {path}")
+        # A plain list or a query list with intrinsics: the name is the first word.
+        names = [line.split()[0] for line in path.read_text().splitlines() if line.strip()]
+    else:
+        names = list(image_list)
+    if not names:
+        raise ValueError(f"The image list {image_list} is empty")
+    return list(dict.fromkeys(names))
+
+
+def read_image(path: Path, grayscale: bool = True) -> np.ndarray:
+    """Read an image as uint8 (H x W if grayscale); a missing/unreadable one raises naming it."""
+    if not path.is_file():
+        raise FileNotFoundError(f"Image not found: {path}")
+    image = cv2.imread(str(path), cv2.IMREAD_GRAYSCALE if grayscale else cv2.IMREAD_COLOR)
+    if image is None:
+        raise ValueError(f"Cannot read image {path} (corrupt or unsupported format)")
+    return image
+
+
+def resize_image(image: np.ndarray, resize_max: int | None, force: bool = False) -> np.ndarray:
+    """Scale so that the longer side is `resize_max` (only down unless `force`); area filter."""
+    h, w = image.shape[:2]
+    if not resize_max or (max(h, w) <= resize_max and not force):
+        return image
+    scale = resize_max / max(h, w)
+    size = (max(1, round(w * scale)), max(1, round(h * scale)))
+    interp = cv2.INTER_AREA if scale < 1 else cv2.INTER_LINEAR
+    return cv2.resize(image, size, interpolation=interp)
+
+
+def build_extractor(conf: dict):
+    """Instantiate the extractor of `conf["model"]`; unknown options are an error, not ignored."""
+    model_conf = dict(conf["model"])
+    name = model_conf.pop("name")
+    if name not in EXTRACTORS:
+        raise ValueError(f"Unknown extractor {name!r}; known: {', '.join(EXTRACTORS)}")
+    cls = EXTRACTORS[name]
+    unknown = set(model_conf) - set(cls.default_conf)
+    if unknown:
+        raise ValueError(f"Unknown options {sorted(unknown)} for extractor {name!r}")
+    return cls(model_conf)
+
+
+def extract_image(extractor, image: np.ndarray, preprocessing: dict) -> dict[str, np.ndarray]:
+    """Features of one grayscale uint8 image in the file layout, in original-image pixels."""
+    h, w = image.shape[:2]
+    resized = resize_image(image, preprocessing["resize_max"], preprocessing["resize_force"])
+    pred = extractor(resized)
+    scale = np.array([w / resized.shape[1], h / resized.shape[0]], np.float32)
+    keypoints = (pred["keypoints"] + 0.5) * scale - 0.5
+    out = {
+        "keypoints": keypoints.astype(np.float32),
+        "descriptors": np.ascontiguousarray(pred["descriptors"].T, dtype=np.float32),
+        "scores": pred["scores"].astype(np.float32),
+        "image_size": np.array([w, h], np.int64),
+        "uncertainty": float(getattr(extractor, "detection_noise", 1.0) * scale.mean()),
+    }
+    if "scales" in pred:
+        out["scales"] = (pred["scales"] * scale.mean()).astype(np.float32)
+    if "oris" in pred:
+        out["oris"] = pred["oris"].astype(np.float32)
+    return out
+
+
+def extract_features(
+    conf: str | dict,
+    image_dir: str | Path,
+    export_dir: str | Path | None = None,
+    *,
+    image_list: list[str] | str | Path | None = None,
+    feature_path: str | Path | None = None,
+    as_half: bool = True,
+    overwrite: bool = False,
+) -> Path:
+    """Extract local features of the images below `image_dir` (or of `image_list`).
+
+    Writes `feature_path`, by default `export_dir/<conf output>.h5`, one group per image,
+    skipping images already in the file unless `overwrite`. Returns the features path.
+    """
+    conf = resolve("extractors", conf)
+    if "model" not in conf:
+        raise ValueError(f"Extractor conf needs a 'model' entry: {conf}")
+    preprocessing = merge(default_preprocessing, conf.get("preprocessing"))
+    if not preprocessing["grayscale"]:
+        raise ValueError("The SIFT extractors work on grayscale images only (grayscale: true)")
+    image_dir = Path(image_dir)
+    if feature_path is None:
+        if export_dir is None:
+            raise ValueError("Give export_dir or feature_path to extract_features")
+        feature_path = Path(export_dir) / f"{conf.get('output', 'feats')}.h5"
+    feature_path = Path(feature_path)
+
+    names = list_image_names(image_dir) if image_list is None else _names_from(image_list)
+    missing = [n for n in names if not (image_dir / n).is_file()]
+    if missing:
+        raise FileNotFoundError(
+            f"{len(missing)} image(s) of the list are not in {image_dir}, e.g. {missing[0]!r}"
+        )
+
+    with io.H5Writer(feature_path) as writer:
+        todo = names if overwrite else [n for n in names if n not in writer]
+        if not todo:
+            logger.info("All %d images already in %s.", len(names), feature_path)
+            return feature_path
+        logger.info(
+            "Extracting %s features of %d images into %s.",
+            conf["model"]["name"],
+            len(todo),
+            feature_path,
+        )
+        extractor = build_extractor(conf)
+        for name in tqdm(todo, desc="extract", unit="img"):
+            image = read_image(image_dir / name, grayscale=True)
+            features = extract_image(extractor, image, preprocessing)
+            io.write_features(writer, name, features, as_half=as_half)
+    return feature_path
+
+
+def main(argv: list[str] | None = None) -> Path:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--image_dir", type=Path, required=True)
+    parser.add_argument("--export_dir", type=Path)
+    parser.add_argument("--feature_path", type=Path)
+    parser.add_argument("--conf", default="sift", choices=sorted(confs))
+    parser.add_argument("--image_list", type=Path, help="text file, one image name a line")
+    parser.add_argument("--as_float", action="store_true", help="store float32, not float16")
+    parser.add_argument("--overwrite", action="store_true")
+    args = parser.parse_args(argv)
+    return extract_features(
+        args.conf,
+        args.image_dir,
+        args.export_dir,
+        image_list=args.image_list,
+        feature_path=args.feature_path,
+        as_half=not args.as_float,
+        overwrite=args.overwrite,
+    )
+
+
+if __name__ == "__main__":
+    logging.basicConfig(level=logging.INFO, format="%(asctime)s %(levelname)s %(message)s")
+    main()

@@ -1,0 +1,258 @@
+"""Step: pairs + features -> matches file (the layout of formats.md), with any matcher.
+
+Presets (`confs`) come from `configs/matchers/*.yaml`:
+`{"output": "matches-nn-ratio", "model": {"name": "nearest_neighbor", ...}}`; the model name is
+looked up in the registry of `mambaglue_loc.matchers` and imported only then.
+"""
+
+from __future__ import annotations
+
+import argparse
+import collections
+import hashlib
+import logging
+import queue
+import threading
+from collections.abc import Iterator, Sequence
+from pathlib import Path
+
+import h5py
+import numpy as np
+from tqdm import tqdm
+
+from . import io
+from .matchers import get_matcher
+from .presets import load_presets, resolve
+
+logger = logging.getLogger(__name__)
+
+confs = load_presets("matchers")
+
+PREFETCH = 4  # pairs loaded ahead of the matcher
+CACHE_SIZE = 32  # images kept in memory: pairs of a retrieval list share their query
+
+
+def dedupe_pairs(pairs: Sequence[tuple[str, str]]) -> list[tuple[str, str]]:
+    """Pairs in input order without repeats, a pair and its reverse counted once, no self-pairs."""
+    seen: set[tuple[str, str]] = set()
+    out = []
+    for name0, name1 in pairs:
+        key = (min(name0, name1), max(name0, name1))
+        if name0 == name1 or key in seen:
+            continue
+        seen.add(key)
+        out.append((name0, name1))
+    return out
+
+
+def _default_matches_path(
+    export_dir: Path, features: Path, conf: dict, pairs: str | Path | Sequence[tuple[str, str]]
+) -> Path:
+    """hloc's naming `<features>_<matcher>_<pairs>.h5`; a list of pairs is named by its hash."""
+    if isinstance(pairs, (str, Path)):
+        tag = Path(pairs).stem
+    else:
+        tag = "pairs-" + hashlib.sha1(repr(list(pairs)).encode()).hexdigest()[:10]
+    return export_dir / f"{features.stem}_{conf.get('output', 'matches')}_{tag}.h5"
+
+
+class _FeatureSource:
+    """Reads features of single images from one or two open files, with a small LRU cache."""
+
+    def __init__(self, path: Path):
+        self.path = path
+        self.fd = io.open_h5(path)
+        self.names = set(io.item_names(self.fd))
+        self.cache: collections.OrderedDict[str, dict] = collections.OrderedDict()
+
+    def get(self, name: str) -> dict[str, np.ndarray]:
+        if name in self.cache:
+            self.cache.move_to_end(name)
+            return self.cache[name]
+        feats = io.read_features(self.path, name, fd=self.fd)
+        self.cache[name] = feats
+        if len(self.cache) > CACHE_SIZE:
+            self.cache.popitem(last=False)
+        return feats
+
+    def close(self) -> None:
+        self.fd.close()
+
+
+def _prefetch(load, items: list, size: int = PREFETCH) -> Iterator:
+    """Yield `(item, load(item))` with up to `size` items loaded ahead in a background thread."""
+    q: queue.Queue = queue.Queue(maxsize=size)
+    stop = threading.Event()
+    done = object()
+
+    def work() -> None:
+        try:
+            for item in items:
+                if stop.is_set():
+                    return
+                q.put((item, load(item)))
+        except BaseException as e:  # handed to the consumer, raised there
+            q.put(e)
+        q.put(done)
+
+    thread = threading.Thread(target=work, daemon=True)
+    thread.start()
+    try:
+        while (got := q.get()) is not done:
+            if isinstance(got, BaseException):
+                raise got
+            yield got
+    finally:
+        stop.set()
+        while thread.is_alive():  # unblock a producer waiting on a full queue
+            try:
+                q.get(timeout=0.1)
+            except queue.Empty:
+                pass
+        thread.join()
+
+
+def _to_data(feats0: dict, feats1: dict, device) -> dict:
+    """hloc's flat per-pair dict of torch tensors: keypoints0, descriptors0, ..., image_size1."""
+    import torch
+
+    data = {}
+    for suffix, feats in (("0", feats0), ("1", feats1)):
+        for key, value in feats.items():
+            if isinstance(value, np.ndarray):
+                data[key + suffix] = torch.from_numpy(value).to(device)
+    return data
+
+
+def match_features(
+    conf: str | dict,
+    pairs: str | Path | Sequence[tuple[str, str]],
+    features: str | Path,
+    export_dir: str | Path | None = None,
+    *,
+    matches: str | Path | None = None,
+    features_ref: str | Path | None = None,
+    overwrite: bool = False,
+) -> Path:
+    """Match the features of each pair (image 0 from `features`, image 1 from `features_ref`
+    or the same file) and write `matches`, by default
+    `export_dir/<features stem>_<conf output>_<pairs stem>.h5`. Returns the matches path.
+
+    A pair and its reverse are matched once; pairs already in the file are skipped unless
+    `overwrite`. Every image is checked to be in its features file before anything is matched.
+    """
+    import torch
+
+    conf = resolve("matchers", conf)
+    if "model" not in conf or "name" not in conf["model"]:
+        raise ValueError(f"Matcher conf needs a 'model' with a 'name': {conf}")
+    features = Path(features)
+    features_ref = Path(features_ref) if features_ref is not None else features
+    if matches is None:
+        if export_dir is None:
+            raise ValueError("Give export_dir or matches to match_features")
+        matches = _default_matches_path(Path(export_dir), features, conf, pairs)
+    matches = Path(matches)
+
+    pair_list = io.parse_pairs(pairs) if isinstance(pairs, (str, Path)) else list(pairs)
+    pair_list = dedupe_pairs([(str(a), str(b)) for a, b in pair_list])
+
+    model_conf = dict(conf["model"])
+    matcher_cls = get_matcher(model_conf.pop("name"))
+    source0 = _FeatureSource(features)
+    source1 = source0 if features_ref == features else _FeatureSource(features_ref)
+    try:
+        for index, source in ((0, source0), (1, source1)):
+            missing = sorted({pair[index] for pair in pair_list} - source.names)
+            if missing:
+                raise KeyError(
+                    f"{len(missing)} image(s) of the pairs are not in the features file "
+                    f"{source.path}: {', '.join(missing[:5])}"
+                    + (" ..." if len(missing) > 5 else "")
+                )
+        with io.H5Writer(matches) as writer:
+            todo = _pairs_to_do(writer.fd, pair_list, overwrite)
+            if not todo:
+                logger.info("All %d pairs already in %s.", len(pair_list), matches)
+                return matches
+            device = "cuda" if torch.cuda.is_available() else "cpu"
+            matcher = matcher_cls(model_conf)
+            if hasattr(matcher, "to"):
+                matcher = matcher.to(device).eval()
+            dim = getattr(matcher, "descriptor_dim", None)
+            logger.info("Matching %d pairs into %s.", len(todo), matches)
+
+            def load(pair: tuple[str, str]) -> tuple[dict, dict]:
+                return source0.get(pair[0]), source1.get(pair[1])
+
+            for (name0, name1), (feats0, feats1) in tqdm(
+                _prefetch(load, todo), total=len(todo), desc="match", unit="pair"
+            ):
+                matches0, scores0 = _match_pair(matcher, feats0, feats1, name0, name1, dim, device)
+                io.write_matches(writer, name0, name1, matches0, scores0, len(feats1["keypoints"]))
+    finally:
+        source0.close()
+        if source1 is not source0:
+            source1.close()
+    return matches
+
+
+def _pairs_to_do(
+    fd: h5py.File, pairs: list[tuple[str, str]], overwrite: bool
+) -> list[tuple[str, str]]:
+    """Pairs not in the file yet; with `overwrite`, all pairs, their old groups removed."""
+    if not overwrite:
+        return [p for p in pairs if not io.has_pair(fd, *p)]
+    for pair in pairs:
+        while io.has_pair(fd, *pair):
+            del fd[io.find_pair(fd, *pair)[0]]
+    return pairs
+
+
+def _match_pair(matcher, feats0, feats1, name0, name1, dim, device):
+    """matches0 and scores0 of one pair as numpy arrays, checking what the matcher needs."""
+    d0, d1 = feats0["descriptors"].shape[0], feats1["descriptors"].shape[0]
+    if d0 != d1 or (dim is not None and d0 != dim):
+        raise ValueError(
+            f"Descriptor sizes of pair ({name0}, {name1}) are {d0} and {d1}"
+            + (f", the matcher expects {dim}" if dim is not None else ", they must agree")
+        )
+    n0, n1 = len(feats0["keypoints"]), len(feats1["keypoints"])
+    if n0 == 0 or n1 == 0:
+        return np.full(n0, -1, np.int64), np.zeros(n0, np.float32)
+    data = _to_data(feats0, feats1, device)
+    absent = [k for k in getattr(matcher, "required_inputs", []) if k not in data]
+    if absent:
+        raise KeyError(f"Matcher needs {absent}, absent from the features of ({name0}, {name1})")
+    pred = matcher(data)
+    matches0 = pred["matches0"].reshape(-1).cpu().numpy()
+    scores0 = pred["matching_scores0"].reshape(-1).float().cpu().numpy()
+    if len(matches0) != n0 or matches0.max(initial=-1) >= n1 or matches0.min(initial=-1) < -1:
+        raise RuntimeError(f"Matcher returned invalid matches0 for ({name0}, {name1})")
+    return matches0, np.where(matches0 > -1, scores0, 0)
+
+
+def main(argv: list[str] | None = None) -> Path:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--pairs", type=Path, required=True)
+    parser.add_argument("--features", type=Path, required=True)
+    parser.add_argument("--export_dir", type=Path)
+    parser.add_argument("--matches", type=Path)
+    parser.add_argument("--features_ref", type=Path)
+    parser.add_argument("--conf", default="nn-ratio", choices=sorted(confs))
+    parser.add_argument("--overwrite", action="store_true")
+    args = parser.parse_args(argv)
+    return match_features(
+        args.conf,
+        args.pairs,
+        args.features,
+        args.export_dir,
+        matches=args.matches,
+        features_ref=args.features_ref,
+        overwrite=args.overwrite,
+    )
+
+
+if __name__ == "__main__":
+    logging.basicConfig(level=logging.INFO, format="%(asctime)s %(levelname)s %(message)s")
+    main()

@@ -1,0 +1,632 @@
+"""MambaGlue: sparse feature matching with a Mamba + attention mixer (the whole model, one file).
+
+Read top to bottom: keypoint order for the scan, positional encoding, the three blocks of a
+layer (MambaAttention mixer, cross-attention, confidence regressor), the match assignment, and
+the model with its adaptive depth (exit test) and width (point pruning).
+
+The LightGlue baseline is a preset of this same code: `mixer="attention"` drops the Mamba and
+direct branches of the mixer, `confidence_head="linear"` uses LightGlue's one-layer classifier.
+
+Input (as LightGlue): `{"image0": {"keypoints": B x M x 2, "descriptors": B x M x D,
+"image_size": B x 2 (w, h), ["scales", "oris" (degrees)], ["mask": B x M bool]}, "image1": ...}`.
+Output: `matches0`, `matching_scores0`, `matches1`, `matching_scores1` (indices into the input
+order, -1 = unmatched), `matches` / `scores` (lists of S x 2 / S per pair), `stop` (layers
+run), `prune0` / `prune1` (layers each keypoint took part in).
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+from pathlib import Path
+
+import torch
+import torch.nn.functional as F
+from torch import nn
+
+from .scan import selective_scan, softplus_inverse
+
+logger = logging.getLogger(__name__)
+
+WEIGHTS_DIR = Path(__file__).resolve().parents[1] / "weights"
+
+# Per-feature defaults: what a shipped weight set was trained on.
+FEATURES = {"sift": {"input_dim": 128, "add_scale_ori": True}}
+
+# Conf keys that change the parameters; a weights file must agree with the model on them.
+ARCHITECTURE_KEYS = (
+    "input_dim",
+    "descriptor_dim",
+    "n_layers",
+    "num_heads",
+    "add_scale_ori",
+    "mixer",
+    "confidence_head",
+    "d_state",
+    "conv_kernel",
+)
+
+
+# ---------------------------------------------------------------------------------------------
+# Keypoint order: the scan needs a sequence, keypoints are a set.
+# ---------------------------------------------------------------------------------------------
+def hilbert_index(x: torch.Tensor, y: torch.Tensor, order: int = 16) -> torch.Tensor:
+    """Index along a Hilbert curve of integer grid coordinates in [0, 2**order).
+
+    Neighbours on the curve are neighbours in the image, so the scan's recurrence and the
+    convolution mix nearby keypoints, and the order depends only on positions.
+    """
+    x, y = x.long().clone(), y.long().clone()
+    n = 1 << order
+    d = torch.zeros_like(x)
+    s = n >> 1
+    while s > 0:
+        rx = (x & s) > 0
+        ry = (y & s) > 0
+        d += s * s * ((3 * rx.long()) ^ ry.long())
+        flip = (~ry) & rx
+        x = torch.where(flip, n - 1 - x, x)
+        y = torch.where(flip, n - 1 - y, y)
+        swap = ~ry
+        x, y = torch.where(swap, y, x), torch.where(swap, x, y)
+        s >>= 1
+    return d
+
+
+def token_order(
+    kpts: torch.Tensor, desc: torch.Tensor, mask: torch.Tensor, tie_break: torch.Tensor
+) -> torch.Tensor:
+    """Permutation (B x M) that sorts keypoints along the Hilbert curve, padding last.
+
+    `kpts` are normalised to [-1, 1]. Keypoints in the same grid cell (SIFT repeats a location
+    for each orientation) are ordered by a fixed projection of their descriptor, so the order
+    is a function of the keypoints alone, never of how they were stored.
+    """
+    grid = ((kpts.float().clamp(-1, 1) + 1) / 2 * 65535).round().long()
+    primary = hilbert_index(grid[..., 0], grid[..., 1])
+    primary = torch.where(mask, primary, torch.full_like(primary, 1 << 40))
+    secondary = desc.float() @ tie_break
+    perm = torch.sort(secondary, dim=1, stable=True).indices
+    perm = perm.gather(1, torch.sort(primary.gather(1, perm), dim=1, stable=True).indices)
+    return perm
+
+
+def normalize_keypoints(kpts: torch.Tensor, size: torch.Tensor) -> torch.Tensor:
+    """Centre on the image and scale by half its longer side: coordinates in [-1, 1]."""
+    size = size.to(kpts)
+    shift = size / 2
+    scale = size.max(-1).values / 2
+    return (kpts - shift[:, None]) / scale[:, None, None]
+
+
+# ---------------------------------------------------------------------------------------------
+# Positional encoding (LightGlue's learnable Fourier features, used as a rotary encoding).
+# ---------------------------------------------------------------------------------------------
+def rotate_half(x: torch.Tensor) -> torch.Tensor:
+    x = x.unflatten(-1, (-1, 2))
+    x1, x2 = x.unbind(dim=-1)
+    return torch.stack((-x2, x1), dim=-1).flatten(start_dim=-2)
+
+
+def apply_rotary(freqs: torch.Tensor, t: torch.Tensor) -> torch.Tensor:
+    """R(p) t: with queries and keys both rotated, q_i^T R(p_j - p_i) k_j appears in q.k."""
+    return (t * freqs[0]) + (rotate_half(t) * freqs[1])
+
+
+class LearnableFourierPositionalEncoding(nn.Module):
+    def __init__(self, input_dim: int, head_dim: int, gamma: float = 1.0):
+        super().__init__()
+        self.Wr = nn.Linear(input_dim, head_dim // 2, bias=False)
+        nn.init.normal_(self.Wr.weight.data, mean=0, std=gamma**-2)
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        """B x N x input_dim -> 2 x B x 1 x N x head_dim (cosines, sines)."""
+        projected = self.Wr(x)
+        emb = torch.stack([torch.cos(projected), torch.sin(projected)], 0).unsqueeze(-3)
+        return emb.repeat_interleave(2, dim=-1)
+
+
+def feed_forward(in_dim: int, dim: int) -> nn.Sequential:
+    """The update MLP of both blocks: x <- x + MLP([x | m])."""
+    return nn.Sequential(
+        nn.Linear(in_dim, 2 * dim),
+        nn.LayerNorm(2 * dim, elementwise_affine=True),
+        nn.GELU(),
+        nn.Linear(2 * dim, dim),
+    )
+
+
+def mask_fill_value(x: torch.Tensor) -> float:
+    """A large negative for masked logits that stays finite (no NaN in fully masked rows)."""
+    return -torch.finfo(x.dtype).max / 4
+
+
+# ---------------------------------------------------------------------------------------------
+# Layer, part 1: the MambaAttention mixer (self-attention | direct input | Mamba).
+# ---------------------------------------------------------------------------------------------
+class SelfAttention(nn.Module):
+    """Branch (i): attention within one image, score q_i^T R(p_j - p_i) k_j."""
+
+    def __init__(self, dim: int, num_heads: int):
+        super().__init__()
+        self.num_heads = num_heads
+        self.Wqkv = nn.Linear(dim, 3 * dim, bias=True)
+        self.out_proj = nn.Linear(dim, dim, bias=True)
+
+    def forward(self, x: torch.Tensor, encoding: torch.Tensor, mask: torch.Tensor | None):
+        qkv = self.Wqkv(x).unflatten(-1, (self.num_heads, -1, 3)).transpose(1, 2)
+        q, k, v = qkv[..., 0], qkv[..., 1], qkv[..., 2]
+        q, k = apply_rotary(encoding, q), apply_rotary(encoding, k)
+        attn_mask = None if mask is None else mask[:, None, None, :]
+        context = F.scaled_dot_product_attention(q, k, v, attn_mask=attn_mask)
+        return self.out_proj(context.transpose(1, 2).flatten(start_dim=-2))
+
+
+class MambaBranch(nn.Module):
+    """Branch (iii): f(x) = SiLU(Conv1d(Linear(d -> d/2)(x))) over the token sequence;
+    y = Linear(d/2 -> d)(Scan(f(x))) with a selective scan, z = Linear(d/2 -> d)(f(x)).
+    """
+
+    def __init__(self, dim: int, d_state: int, conv_kernel: int):
+        super().__init__()
+        inner = dim // 2
+        self.dt_rank = math.ceil(dim / 16)
+        self.in_proj = nn.Linear(dim, inner)
+        self.conv = nn.Conv1d(inner, inner, conv_kernel, padding=conv_kernel // 2, groups=inner)
+        self.x_proj = nn.Linear(inner, self.dt_rank + 2 * d_state, bias=False)
+        self.dt_proj = nn.Linear(self.dt_rank, inner)
+        # Mamba's initialisation: A = -[1..N] per channel, steps log-uniform in [1e-3, 1e-1].
+        self.A_log = nn.Parameter(torch.log(torch.arange(1, d_state + 1).float()).repeat(inner, 1))
+        self.D = nn.Parameter(torch.ones(inner))
+        dt = torch.exp(torch.rand(inner) * (math.log(0.1) - math.log(1e-3)) + math.log(1e-3))
+        with torch.no_grad():
+            self.dt_proj.bias.copy_(softplus_inverse(dt))
+        self.out_y = nn.Linear(inner, dim)
+        self.out_z = nn.Linear(inner, dim)
+
+    def forward(self, x: torch.Tensor, mask: torch.Tensor | None) -> tuple[torch.Tensor, ...]:
+        u = self.in_proj(x)
+        if mask is not None:  # padding sits at the end of the sequence: zero it for the conv
+            u = u * mask[..., None]
+        u = F.silu(self.conv(u.transpose(1, 2))[..., : x.shape[1]].transpose(1, 2))
+        dt, B, C = self.x_proj(u).split([self.dt_rank, *(2 * [self.A_log.shape[1]])], dim=-1)
+        delta = F.softplus(self.dt_proj(dt))
+        scanned = selective_scan(u, delta, -torch.exp(self.A_log), B, C, self.D).to(u.dtype)
+        return self.out_y(scanned), self.out_z(u)
+
+
+class Mixer(nn.Module):
+    """Self-mixing of one image's states; `mamba=False` is LightGlue's self-attention block."""
+
+    def __init__(self, dim: int, num_heads: int, mamba: bool, d_state: int, conv_kernel: int):
+        super().__init__()
+        self.attention = SelfAttention(dim, num_heads)
+        self.mamba = MambaBranch(dim, d_state, conv_kernel) if mamba else None
+        self.ffn = feed_forward((4 if mamba else 2) * dim, dim)
+
+    def forward(self, x: torch.Tensor, encoding: torch.Tensor, mask: torch.Tensor | None):
+        message = [self.attention(x, encoding, mask)]  # s
+        if self.mamba is not None:
+            message += self.mamba(x, mask)  # y, z
+        # [x | m] with m = [s | y | z]: the direct branch (ii) is x itself.
+        return x + self.ffn(torch.cat([x, *message], -1))
+
+
+# ---------------------------------------------------------------------------------------------
+# Layer, part 2: bidirectional cross-attention (one similarity matrix for both directions).
+# ---------------------------------------------------------------------------------------------
+class CrossAttention(nn.Module):
+    def __init__(self, dim: int, num_heads: int):
+        super().__init__()
+        self.heads = num_heads
+        self.scale = (dim // num_heads) ** -0.5
+        self.to_qk = nn.Linear(dim, dim)
+        self.to_v = nn.Linear(dim, dim)
+        self.to_out = nn.Linear(dim, dim)
+        self.ffn = feed_forward(2 * dim, dim)
+
+    def forward(self, x0, x1, mask0, mask1):
+        def heads(t):
+            return t.unflatten(-1, (self.heads, -1)).transpose(1, 2)
+
+        qk0, qk1 = heads(self.to_qk(x0)) * self.scale**0.5, heads(self.to_qk(x1)) * self.scale**0.5
+        v0, v1 = heads(self.to_v(x0)), heads(self.to_v(x1))
+        sim = torch.einsum("bhid,bhjd->bhij", qk0, qk1)
+        if mask0 is not None:
+            pair_mask = mask0[:, None, :, None] & mask1[:, None, None, :]
+            sim = sim.masked_fill(~pair_mask, mask_fill_value(sim))
+        m0 = torch.softmax(sim, dim=-1) @ v1
+        m1 = torch.softmax(sim.transpose(-2, -1), dim=-1) @ v0
+        m0, m1 = (self.to_out(m.transpose(1, 2).flatten(start_dim=-2)) for m in (m0, m1))
+        return x0 + self.ffn(torch.cat([x0, m0], -1)), x1 + self.ffn(torch.cat([x1, m1], -1))
+
+
+class Layer(nn.Module):
+    def __init__(self, dim: int, num_heads: int, mamba: bool, d_state: int, conv_kernel: int):
+        super().__init__()
+        self.mixer = Mixer(dim, num_heads, mamba, d_state, conv_kernel)
+        self.cross = CrossAttention(dim, num_heads)
+
+    def forward(self, x0, x1, encoding0, encoding1, mask0=None, mask1=None):
+        x0 = self.mixer(x0, encoding0, mask0)  # shared weights for both images
+        x1 = self.mixer(x1, encoding1, mask1)
+        return self.cross(x0, x1, mask0, mask1)
+
+
+# ---------------------------------------------------------------------------------------------
+# Layer, part 3: confidence of each point that its match is already final.
+# ---------------------------------------------------------------------------------------------
+class Confidence(nn.Module):
+    """`deep`: Sigmoid(MLP(d -> d/2 -> d/4 -> 1)) (MambaGlue); `linear`: Sigmoid(Linear(d -> 1))
+    (LightGlue). Reads detached states: training it never changes the matching layers.
+    """
+
+    def __init__(self, dim: int, kind: str):
+        super().__init__()
+        if kind == "deep":
+            self.net = nn.Sequential(
+                nn.Linear(dim, dim // 2),
+                nn.GELU(),
+                nn.Linear(dim // 2, dim // 4),
+                nn.GELU(),
+                nn.Linear(dim // 4, 1),
+            )
+        elif kind == "linear":
+            self.net = nn.Linear(dim, 1)
+        else:
+            raise ValueError(f"confidence_head must be 'deep' or 'linear', got {kind!r}")
+
+    def logits(self, x: torch.Tensor) -> torch.Tensor:
+        return self.net(x.detach()).squeeze(-1)
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        return torch.sigmoid(self.logits(x))
+
+
+# ---------------------------------------------------------------------------------------------
+# Match assignment: double softmax with matchability, then mutual nearest neighbours.
+# ---------------------------------------------------------------------------------------------
+class MatchAssignment(nn.Module):
+    def __init__(self, dim: int):
+        super().__init__()
+        self.matchability = nn.Linear(dim, 1)
+        self.final_proj = nn.Linear(dim, dim)
+
+    def get_matchability(self, x: torch.Tensor) -> torch.Tensor:
+        return torch.sigmoid(self.matchability(x)).squeeze(-1)
+
+    def forward(self, x0, x1, mask0=None, mask1=None) -> torch.Tensor:
+        """Log assignment B x (M+1) x (N+1); the last row/column is 'unmatched'."""
+        d = x0.shape[-1]
+        m0, m1 = self.final_proj(x0) / d**0.25, self.final_proj(x1) / d**0.25
+        sim = torch.einsum("bmd,bnd->bmn", m0, m1).float()
+        if mask0 is not None:
+            sim = sim.masked_fill(~(mask0[:, :, None] & mask1[:, None, :]), mask_fill_value(sim))
+        z0, z1 = self.matchability(x0).float(), self.matchability(x1).float()
+        b, m, n = sim.shape
+        certainties = F.logsigmoid(z0) + F.logsigmoid(z1).transpose(1, 2)
+        scores = sim.new_zeros((b, m + 1, n + 1))
+        scores[:, :m, :n] = F.log_softmax(sim, 2) + F.log_softmax(sim, 1) + certainties
+        scores[:, :-1, -1] = F.logsigmoid(-z0.squeeze(-1))
+        scores[:, -1, :-1] = F.logsigmoid(-z1.squeeze(-1))
+        return scores
+
+
+def filter_matches(scores: torch.Tensor, threshold: float):
+    """Mutual nearest neighbours of the assignment whose probability exceeds `threshold`."""
+    max0, max1 = scores[:, :-1, :-1].max(2), scores[:, :-1, :-1].max(1)
+    m0, m1 = max0.indices, max1.indices
+    indices0 = torch.arange(m0.shape[1], device=m0.device)[None]
+    indices1 = torch.arange(m1.shape[1], device=m1.device)[None]
+    mutual0 = indices0 == m1.gather(1, m0)
+    mutual1 = indices1 == m0.gather(1, m1)
+    zero = scores.new_tensor(0)
+    mscores0 = torch.where(mutual0, max0.values.exp(), zero)
+    mscores1 = torch.where(mutual1, mscores0.gather(1, m1), zero)
+    valid0 = mutual0 & (mscores0 > threshold)
+    valid1 = mutual1 & valid0.gather(1, m1)
+    m0 = torch.where(valid0, m0, -1)
+    m1 = torch.where(valid1, m1, -1)
+    return m0, m1, torch.where(valid0, mscores0, zero), torch.where(valid1, mscores1, zero)
+
+
+# ---------------------------------------------------------------------------------------------
+# The model.
+# ---------------------------------------------------------------------------------------------
+class MambaGlue(nn.Module):
+    default_conf = {
+        "name": "mambaglue",
+        "input_dim": 128,  # descriptor size of the features
+        "descriptor_dim": 128,  # size of the states
+        "n_layers": 6,
+        "num_heads": 4,
+        "add_scale_ori": True,  # encode log-scale and orientation with the position
+        "mixer": "mamba_attention",  # "mamba_attention" (MambaGlue) | "attention" (LightGlue)
+        "confidence_head": "deep",  # "deep" (MambaGlue) | "linear" (LightGlue)
+        "d_state": 8,  # state size N of the selective scan
+        "conv_kernel": 3,  # width of the depthwise convolution before the scan
+        "depth_confidence": 0.95,  # exit-test ratio alpha; -1 disables early stopping
+        "width_confidence": 0.99,  # point pruning; -1 disables
+        "filter_threshold": 0.1,  # match probability below which a match is dropped
+        "weights": None,  # a shipped weight name (e.g. "mambaglue_sift"), a path, or None
+    }
+    required_data_keys = ["image0", "image1"]
+
+    def __init__(self, features: str | None = None, **conf):
+        super().__init__()
+        unknown = set(conf) - set(self.default_conf)
+        if unknown:
+            raise ValueError(f"Unknown MambaGlue conf keys: {sorted(unknown)}")
+        if features is not None and features not in FEATURES:
+            raise ValueError(f"Unknown features {features!r}; shipped: {sorted(FEATURES)}")
+        self.conf = conf = {**self.default_conf, **FEATURES.get(features, {}), **conf}
+        if conf["mixer"] not in ("mamba_attention", "attention"):
+            raise ValueError(f"mixer must be 'mamba_attention' or 'attention': {conf['mixer']!r}")
+        if features is not None and conf["weights"] is None:
+            conf["weights"] = f"{self.preset_name}_{features}"
+        dim, n_layers = conf["descriptor_dim"], conf["n_layers"]
+        head_dim = dim // conf["num_heads"]
+        self.input_proj = (
+            nn.Linear(conf["input_dim"], dim) if conf["input_dim"] != dim else nn.Identity()
+        )
+        self.posenc = LearnableFourierPositionalEncoding(
+            5 if conf["add_scale_ori"] else 2, head_dim
+        )
+        mamba = conf["mixer"] == "mamba_attention"
+        self.layers = nn.ModuleList(
+            Layer(dim, conf["num_heads"], mamba, conf["d_state"], conf["conv_kernel"])
+            for _ in range(n_layers)
+        )
+        self.log_assignment = nn.ModuleList(MatchAssignment(dim) for _ in range(n_layers))
+        self.confidence = nn.ModuleList(
+            Confidence(dim, conf["confidence_head"]) for _ in range(n_layers - 1)
+        )
+        tie_break = torch.randn(conf["input_dim"], generator=torch.Generator().manual_seed(0))
+        self.register_buffer("tie_break", tie_break, persistent=False)
+        thresholds = [self.confidence_threshold(i) for i in range(n_layers)]
+        self.register_buffer("confidence_thresholds", torch.tensor(thresholds), persistent=False)
+        if conf["weights"] is not None:
+            self.load_weights(conf["weights"])
+
+    @property
+    def preset_name(self) -> str:
+        return "mambaglue" if self.conf["mixer"] == "mamba_attention" else "lightglue"
+
+    def confidence_threshold(self, layer_index: int) -> float:
+        """lambda_n: strict in early layers, relaxing with depth (LightGlue's schedule)."""
+        return min(max(0.8 + 0.1 * math.exp(-4.0 * layer_index / self.conf["n_layers"]), 0), 1)
+
+    # -- weights --------------------------------------------------------------------------
+    def load_weights(self, weights: str | Path) -> None:
+        path = Path(weights)
+        if not path.suffix:
+            path = WEIGHTS_DIR / f"{weights}.pth"
+        if not path.exists():
+            raise FileNotFoundError(
+                f"No weights at {path}. Shipped weights live in {WEIGHTS_DIR}; train new ones with "
+                "`python -m mambaglue_loc.train`, or pass weights=None for a random model."
+            )
+        checkpoint = torch.load(path, map_location="cpu", weights_only=True)
+        saved_conf = checkpoint.get("conf", {})
+        differ = {
+            k: (saved_conf[k], self.conf[k])
+            for k in ARCHITECTURE_KEYS
+            if k in saved_conf and saved_conf[k] != self.conf[k]
+        }
+        if differ:
+            details = ", ".join(f"{k}: file {a!r} vs model {b!r}" for k, (a, b) in differ.items())
+            raise ValueError(f"Weights {path} do not fit the conf ({details})")
+        state = checkpoint.get("model", checkpoint)
+        try:
+            self.load_state_dict(state)
+        except RuntimeError as error:
+            raise ValueError(f"Weights {path} do not fit the model: {error}") from None
+        logger.info("Loaded %s weights from %s", self.preset_name, path)
+
+    # -- inputs ---------------------------------------------------------------------------
+    def _prepare(self, image: dict, which: str) -> dict:
+        """Validate one image's inputs and normalise positions; returns tensors B x M x ..."""
+        kpts, desc = image["keypoints"], image["descriptors"]
+        if kpts.ndim != 3 or kpts.shape[-1] != 2:
+            raise ValueError(f"{which} keypoints must be B x M x 2, got {tuple(kpts.shape)}")
+        if desc.ndim != 3 or desc.shape[:2] != kpts.shape[:2]:
+            raise ValueError(
+                f"{which}: {tuple(desc.shape)} descriptors for {tuple(kpts.shape)} keypoints "
+                "(expected B x M x D with the keypoints' B and M)"
+            )
+        if desc.shape[-1] != self.conf["input_dim"]:
+            raise ValueError(
+                f"{which} descriptors have dimension {desc.shape[-1]}, the model expects "
+                f"input_dim={self.conf['input_dim']}"
+            )
+        if not (torch.isfinite(kpts).all() and torch.isfinite(desc).all()):
+            raise ValueError(f"{which} keypoints or descriptors contain NaN or inf")
+        b, m = kpts.shape[:2]
+        size = image.get("image_size")
+        if size is None:
+            size = kpts.amax(1) + 1 if m else kpts.new_ones(b, 2)
+        size = torch.as_tensor(size, device=kpts.device).reshape(b, 2).float()
+        mask = image.get("mask")
+        mask = torch.ones(b, m, dtype=torch.bool, device=kpts.device) if mask is None else mask
+        position = normalize_keypoints(kpts.float(), size)
+        geometry = [position]
+        if self.conf["add_scale_ori"]:
+            for key in ("scales", "oris"):
+                if key not in image:
+                    raise ValueError(f"{which}: the model uses add_scale_ori and needs '{key}'")
+            scales = image["scales"].float().clamp(min=1e-3) / (size.max(-1).values[:, None] / 2)
+            oris = torch.deg2rad(image["oris"].float())
+            geometry += [s[..., None] for s in (scales.log(), oris.cos(), oris.sin())]
+        geometry = torch.cat(geometry, -1)
+        order = token_order(position, desc, mask, self.tie_break.to(desc.device))
+
+        def gather(t):  # noqa: E306 - tiny local helper
+            return t.gather(1, order.view(b, m, *[1] * (t.ndim - 2)).expand_as(t))
+
+        return {
+            "desc": gather(desc),
+            "geometry": gather(geometry),
+            "mask": gather(mask),
+            "order": order,
+        }
+
+    # -- the network ----------------------------------------------------------------------
+    def forward(self, data: dict) -> dict:
+        for key in self.required_data_keys:
+            if key not in data:
+                raise ValueError(f"MambaGlue input misses '{key}'")
+        im0, im1 = self._prepare(data["image0"], "image0"), self._prepare(data["image1"], "image1")
+        b, m, n = im0["desc"].shape[0], im0["desc"].shape[1], im1["desc"].shape[1]
+        if m == 0 or n == 0:
+            return self._empty_output(b, m, n, im0["desc"].device)
+        if self.training:
+            return self._forward_train(im0, im1)
+        return self._forward_inference(im0, im1)
+
+    def _embed(self, im: dict):
+        mask = None if bool(im["mask"].all()) else im["mask"]
+        return self.input_proj(im["desc"]), self.posenc(im["geometry"]), mask
+
+    def _forward_train(self, im0: dict, im1: dict) -> dict:
+        """Full depth, no pruning: the log assignment and confidence logits of every layer,
+        rows and columns in the input order (for deep supervision)."""
+        x0, enc0, mask0 = self._embed(im0)
+        x1, enc1, mask1 = self._embed(im1)
+        inv0, inv1 = im0["order"].argsort(1), im1["order"].argsort(1)
+        log_assignments, confidences0, confidences1 = [], [], []
+        for i, layer in enumerate(self.layers):
+            x0, x1 = layer(x0, x1, enc0, enc1, mask0, mask1)
+            scores = self.log_assignment[i](x0, x1, mask0, mask1)
+            log_assignments.append(unsort_assignment(scores, inv0, inv1))
+            if i < len(self.layers) - 1:
+                confidences0.append(self.confidence[i].logits(x0).gather(1, inv0))
+                confidences1.append(self.confidence[i].logits(x1).gather(1, inv1))
+        return {
+            "log_assignments": log_assignments,
+            "confidence_logits0": confidences0,
+            "confidence_logits1": confidences1,
+        }
+
+    def _forward_inference(self, im0: dict, im1: dict) -> dict:
+        conf = self.conf
+        b, size0, size1 = im0["desc"].shape[0], im0["desc"].shape[1], im1["desc"].shape[1]
+        if b == 1:  # drop padding: a single pair needs no masks, and can be pruned
+            im0, im1 = (
+                {k: v[:, im["mask"][0]] if k != "order" else v for k, v in im.items()}
+                for im in (im0, im1)
+            )
+        x0, enc0, mask0 = self._embed(im0)
+        x1, enc1, mask1 = self._embed(im1)
+        m, n = x0.shape[1], x1.shape[1]
+        ind0 = torch.arange(m, device=x0.device)[None].expand(b, -1)
+        ind1 = torch.arange(n, device=x0.device)[None].expand(b, -1)
+        prune0, prune1 = torch.ones_like(ind0), torch.ones_like(ind1)
+        early_stop = conf["depth_confidence"] > 0
+        prune = conf["width_confidence"] > 0 and b == 1
+        for i, layer in enumerate(self.layers):
+            x0, x1 = layer(x0, x1, enc0, enc1, mask0, mask1)
+            if i == len(self.layers) - 1 or not (early_stop or prune):
+                continue
+            c0, c1 = self.confidence[i](x0), self.confidence[i](x1)
+            if early_stop and self._should_stop(c0, c1, mask0, mask1, i):
+                break
+            if prune:
+                keep0 = self._keep_mask(c0, self.log_assignment[i].get_matchability(x0), i)[0]
+                keep1 = self._keep_mask(c1, self.log_assignment[i].get_matchability(x1), i)[0]
+                if not (keep0.any() and keep1.any()):
+                    break  # nothing matchable left on one side: assign now
+                ind0, ind1 = ind0[:, keep0], ind1[:, keep1]
+                x0, x1, enc0, enc1 = (
+                    x0[:, keep0],
+                    x1[:, keep1],
+                    enc0[..., keep0, :],
+                    enc1[..., keep1, :],
+                )
+                prune0[:, ind0[0]] += 1
+                prune1[:, ind1[0]] += 1
+        scores = self.log_assignment[i](x0, x1, mask0, mask1)
+        m0, m1, mscores0, mscores1 = filter_matches(scores, conf["filter_threshold"])
+        if mask0 is not None:
+            m0, mscores0 = m0.masked_fill(~mask0, -1), mscores0.masked_fill(~mask0, 0)
+            m1, mscores1 = m1.masked_fill(~mask1, -1), mscores1.masked_fill(~mask1, 0)
+        # Back from pruned, sorted tokens to the caller's keypoint indices.
+        order0, order1 = im0["order"][:, :m], im1["order"][:, :n]  # padding was last
+        out0 = self._scatter_back(m0, mscores0, ind0, ind1, order0, order1, prune0, size0)
+        out1 = self._scatter_back(m1, mscores1, ind1, ind0, order1, order0, prune1, size1)
+        return self._output(*out0, *out1, stop=i + 1)
+
+    def _should_stop(self, c0, c1, mask0, mask1, layer_index: int) -> bool:
+        """Exit test: every pair has more than alpha of its points confident (c > lambda_n)."""
+        threshold = self.confidence_thresholds[layer_index]
+        confident = torch.cat([c0 > threshold, c1 > threshold], 1).float()
+        if mask0 is None:
+            ratio = confident.mean(1)
+        else:
+            valid = torch.cat([mask0, mask1], 1).float()
+            ratio = (confident * valid).sum(1) / valid.sum(1).clamp(min=1)
+        return bool((ratio > self.conf["depth_confidence"]).all())
+
+    def _keep_mask(self, confidence, matchability, layer_index: int) -> torch.Tensor:
+        """Prune points that are confidently unmatchable; uncertain points always stay."""
+        keep = matchability > (1 - self.conf["width_confidence"])
+        return keep | (confidence <= self.confidence_thresholds[layer_index])
+
+    @staticmethod
+    def _scatter_back(matches, scores, ind_self, ind_other, order_self, order_other, prune, size):
+        """Map matches of surviving, sorted tokens to indices of the input keypoints."""
+        b = matches.shape[0]
+        # token index (in sorted order) of the match in the other image
+        other_sorted = torch.where(matches >= 0, ind_other.gather(1, matches.clamp(min=0)), -1)
+        other_input = torch.where(
+            other_sorted >= 0, order_other.gather(1, other_sorted.clamp(min=0)), -1
+        )
+        rows = order_self.gather(1, ind_self)  # input index of each surviving token
+        full_matches = matches.new_full((b, size), -1).scatter(1, rows, other_input)
+        full_scores = scores.new_zeros((b, size)).scatter(1, rows, scores)
+        full_prune = prune.new_zeros((b, size)).scatter(1, order_self, prune)
+        return full_matches, full_scores, full_prune
+
+    def _output(self, m0, s0, p0, m1, s1, p1, stop: int) -> dict:
+        valid = m0 > -1
+        idx = torch.arange(m0.shape[1], device=m0.device)
+        matches = [torch.stack([idx[v], mm[v]], -1) for mm, v in zip(m0, valid, strict=True)]
+        scores = [ss[v] for ss, v in zip(s0, valid, strict=True)]
+        return {
+            "matches0": m0,
+            "matches1": m1,
+            "matching_scores0": s0,
+            "matching_scores1": s1,
+            "matches": matches,
+            "scores": scores,
+            "stop": stop,
+            "prune0": p0,
+            "prune1": p1,
+        }
+
+    def _empty_output(self, b: int, m: int, n: int, device) -> dict:
+        if self.training:
+            raise ValueError("Training pairs need keypoints in both images")
+        long = {"dtype": torch.long, "device": device}
+        m0, m1 = torch.full((b, m), -1, **long), torch.full((b, n), -1, **long)
+        s0, s1 = torch.zeros(b, m, device=device), torch.zeros(b, n, device=device)
+        return self._output(m0, s0, torch.zeros_like(m0), m1, s1, torch.zeros_like(m1), stop=0)
+
+
+def unsort_assignment(scores: torch.Tensor, inv0: torch.Tensor, inv1: torch.Tensor):
+    """Reorder a B x (M+1) x (N+1) assignment from token order back to input order."""
+    b, m1, n1 = scores.shape
+    rows = torch.cat([inv0, inv0.new_full((b, 1), m1 - 1)], 1)
+    cols = torch.cat([inv1, inv1.new_full((b, 1), n1 - 1)], 1)
+    scores = scores.gather(1, rows[:, :, None].expand(-1, -1, n1))
+    return scores.gather(2, cols[:, None, :].expand(-1, m1, -1))
+
+
+class LightGlue(MambaGlue):
+    """The LightGlue architecture as a preset of the same code (attention mixer, linear head)."""
+
+    default_conf = {
+        **MambaGlue.default_conf,
+        "name": "lightglue",
+        "mixer": "attention",
+        "confidence_head": "linear",
+    }

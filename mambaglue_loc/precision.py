@@ -1,0 +1,38 @@
+"""Mixed precision, shared by training and inference: bf16 where the hardware has it.
+
+On CPUs with AMX or AVX-512-BF16, bf16 matrix products run several times faster than fp32
+(measured in docs/latency.md); elsewhere bf16 autocast would be emulated and slow, so it is
+switched off.
+"""
+
+from __future__ import annotations
+
+from functools import lru_cache
+from pathlib import Path
+
+import torch
+
+PRECISIONS = ("fp32", "bf16", "fp16", "auto")
+
+
+@lru_cache(maxsize=1)
+def cpu_has_bf16() -> bool:
+    try:
+        flags = Path("/proc/cpuinfo").read_text()
+    except OSError:
+        return False
+    return "avx512_bf16" in flags or "amx_bf16" in flags
+
+
+def autocast(device: torch.device | str, precision: str) -> torch.autocast:
+    """fp32 | bf16 (CUDA, or a CPU with native bf16) | fp16 (CUDA) | auto (fp16 on CUDA)."""
+    if precision not in PRECISIONS:
+        raise ValueError(f"precision must be one of {PRECISIONS}, got {precision!r}")
+    device = torch.device(device)
+    if precision == "auto":
+        precision = "fp16" if device.type == "cuda" else "fp32"
+    if precision == "fp16" and device.type == "cuda":
+        return torch.autocast("cuda", dtype=torch.float16)
+    if precision == "bf16" and (device.type == "cuda" or cpu_has_bf16()):
+        return torch.autocast(device.type, dtype=torch.bfloat16)
+    return torch.autocast(device.type, enabled=False)

@@ -1,0 +1,1 @@
+"""Training of MambaGlue and the LightGlue preset: data, ground truth, losses, loop."""

@@ -1,0 +1,73 @@
+"""The two training objectives of the paper, on the model's training outputs.
+
+Stage 1 (`matching_loss`): negative log-likelihood of the ground-truth assignment at every
+layer (deep supervision), plus the unmatchable terms with weight 1/2 per image:
+    L = -1/N sum_n ( mean_{(i,j) in M} log P_ij + 1/2 mean_{i in A~} log(1 - sigma_i)
+                     + 1/2 mean_{j in B~} log(1 - sigma_j) )
+Stage 2 (`confidence_loss`): binary cross-entropy of each layer's confidence, label = "the
+match of this point at layer n equals its match at the last layer".
+"""
+
+from __future__ import annotations
+
+import torch
+import torch.nn.functional as F
+
+
+def _masked_mean(values: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
+    """Mean over the last dims per pair; pairs without any element contribute zero."""
+    dims = tuple(range(1, values.ndim))
+    return (values * mask).sum(dims) / mask.sum(dims).clamp(min=1)
+
+
+def assignment_nll(
+    log_assignment: torch.Tensor, gt_matches0: torch.Tensor, gt_matches1: torch.Tensor
+) -> tuple[torch.Tensor, dict]:
+    """Per-pair NLL of one layer's B x (M+1) x (N+1) log assignment. gt: index, -1 = unmatchable,
+    -2 = ignored."""
+    m, n = log_assignment.shape[1] - 1, log_assignment.shape[2] - 1
+    positive0 = gt_matches0 >= 0
+    matched = log_assignment[:, :m, :n].gather(2, gt_matches0.clamp(min=0)[..., None])[..., 0]
+    nll_pos = -_masked_mean(matched, positive0.float())
+    unmatchable0 = (gt_matches0 == -1).float()
+    unmatchable1 = (gt_matches1 == -1).float()
+    nll_neg0 = -_masked_mean(log_assignment[:, :m, -1], unmatchable0)
+    nll_neg1 = -_masked_mean(log_assignment[:, -1, :n], unmatchable1)
+    nll = nll_pos + 0.5 * (nll_neg0 + nll_neg1)
+    return nll, {"nll_pos": nll_pos.detach(), "nll_neg": (0.5 * (nll_neg0 + nll_neg1)).detach()}
+
+
+def matching_loss(outputs: dict, batch: dict) -> tuple[torch.Tensor, dict]:
+    """Stage 1: the NLL averaged over all layers."""
+    per_layer = [
+        assignment_nll(la, batch["gt_matches0"], batch["gt_matches1"])
+        for la in outputs["log_assignments"]
+    ]
+    loss = torch.stack([nll for nll, _ in per_layer]).mean(0).mean()
+    metrics = {"loss": loss.detach(), "last_layer_nll": per_layer[-1][0].detach().mean()}
+    metrics.update({k: v.mean() for k, v in per_layer[-1][1].items()})
+    return loss, metrics
+
+
+def confidence_loss(outputs: dict, batch: dict) -> tuple[torch.Tensor, dict]:
+    """Stage 2: BCE on 'this layer's match (or no-match) already equals the last layer's'."""
+    final = outputs["log_assignments"][-1].detach()
+    final0, final1 = final[:, :-1, :].argmax(2), final[:, :, :-1].argmax(1)
+    valid0, valid1 = batch["image0"]["mask"].float(), batch["image1"]["mask"].float()
+    losses, accuracies = [], []
+    for layer, (logits0, logits1) in enumerate(
+        zip(outputs["confidence_logits0"], outputs["confidence_logits1"], strict=True)
+    ):
+        now = outputs["log_assignments"][layer].detach()
+        same0 = (now[:, :-1, :].argmax(2) == final0).float()
+        same1 = (now[:, :, :-1].argmax(1) == final1).float()
+        bce0 = F.binary_cross_entropy_with_logits(logits0.float(), same0, reduction="none")
+        bce1 = F.binary_cross_entropy_with_logits(logits1.float(), same1, reduction="none")
+        losses.append((_masked_mean(bce0, valid0) + _masked_mean(bce1, valid1)) / 2)
+        correct0 = ((logits0 > 0).float() == same0).float()
+        accuracies.append(_masked_mean(correct0, valid0))
+    loss = torch.stack(losses).mean()
+    return loss, {"loss": loss.detach(), "confidence_accuracy": torch.stack(accuracies).mean()}
+
+
+LOSSES = {"matching": matching_loss, "confidence": confidence_loss}

@@ -1,0 +1,397 @@
+"""The training loop: stages, deterministic batches, validation, checkpoints, resume.
+
+`python -m mambaglue_loc.train --conf configs/train/mambaglue_sift.yaml --output runs/NAME`
+
+A run is a list of stages (`matching` on homographies, `matching` on rendered scenes, then
+`confidence` with everything else frozen). The batch at global step s is a pure function of
+the seed and s, so a resumed run sees exactly the pairs an uninterrupted one would, and the
+MambaGlue and LightGlue runs of the same data conf see the same pairs in the same order.
+"""
+
+from __future__ import annotations
+
+import argparse
+import csv
+import logging
+import math
+import os
+import time
+from pathlib import Path
+
+import cv2
+import numpy as np
+import torch
+import yaml
+from tqdm import tqdm
+
+from ..models.mambaglue import FEATURES, LightGlue, MambaGlue, filter_matches
+from ..precision import autocast
+from ..presets import CONFIG_DIR, merge
+from .data import CachedPairs, build_caches, cache_paths
+from .losses import LOSSES
+
+logger = logging.getLogger(__name__)
+
+MODELS = {"mambaglue": MambaGlue, "lightglue": LightGlue}
+
+
+# ---------------------------------------------------------------------------------------------
+# Configuration
+# ---------------------------------------------------------------------------------------------
+def load_conf(path: str | Path, overrides: list[str] = ()) -> dict:
+    """A training YAML, merged over the file named by its `base:` key, then `key.sub=value`
+    overrides (values parsed as YAML; list items addressed by index)."""
+    path = Path(path)
+    with open(path) as f:
+        conf = yaml.safe_load(f) or {}
+    if "base" in conf:
+        base = path.parent / conf.pop("base")
+        conf = merge(load_conf(base), conf)
+    for item in overrides:
+        key, _, value = item.partition("=")
+        *parents, last = key.split(".")
+        node = conf
+        for part in parents:
+            node = node[int(part)] if isinstance(node, list) else node.setdefault(part, {})
+        if isinstance(node, list):
+            node[int(last)] = yaml.safe_load(value)
+        else:
+            node[last] = yaml.safe_load(value)
+    return conf
+
+
+def build_model(model_conf: dict) -> MambaGlue:
+    """A randomly initialised model of the conf's preset (weights are what training makes)."""
+    conf = dict(model_conf)
+    preset, features = conf.pop("preset"), conf.pop("features", None)
+    return MODELS[preset](**{**FEATURES.get(features, {}), **conf, "weights": None})
+
+
+# ---------------------------------------------------------------------------------------------
+# Batches
+# ---------------------------------------------------------------------------------------------
+def collate(items: list[dict]) -> dict:
+    def stack(values):
+        if isinstance(values[0], dict):
+            return {k: stack([v[k] for v in values]) for k in values[0]}
+        return torch.stack(values)
+
+    return stack(items)
+
+
+def to_device(batch, device):
+    if isinstance(batch, dict):
+        return {k: to_device(v, device) for k, v in batch.items()}
+    return batch.to(device)
+
+
+def batch_indices(seed: int, step: int, batch_size: int, size: int) -> list[int]:
+    """Indices of the batch at a stage-local step: epochs of seeded permutations."""
+    start = step * batch_size
+    indices = []
+    for position in range(start, start + batch_size):
+        epoch, offset = divmod(position, size)
+        perm = torch.randperm(size, generator=torch.Generator().manual_seed(seed * 1000 + epoch))
+        indices.append(int(perm[offset]))
+    return indices
+
+
+# ---------------------------------------------------------------------------------------------
+# Validation
+# ---------------------------------------------------------------------------------------------
+def match_metrics(log_assignment: torch.Tensor, batch: dict, threshold: float) -> dict:
+    """Precision and recall of the predicted matches against the ground truth, and for
+    homography pairs the share whose RANSAC homography moves the corners < 3 px."""
+    m0 = filter_matches(log_assignment.float(), threshold)[0]
+    m0 = m0.masked_fill(~batch["image0"]["mask"], -1)
+    gt0 = batch["gt_matches0"]
+    predicted = m0 >= 0
+    correct = predicted & (m0 == gt0)
+    labelled = predicted & (gt0 > -2)
+    metrics = {
+        "precision": (correct.sum(1) / labelled.sum(1).clamp(min=1)).mean(),
+        "recall": (correct.sum(1) / (gt0 >= 0).sum(1).clamp(min=1)).mean(),
+        "num_matches": predicted.sum(1).float().mean(),
+    }
+    if "H_1from0" in batch:
+        ok = []
+        for b in range(m0.shape[0]):
+            valid = predicted[b]
+            k0 = batch["image0"]["keypoints"][b][valid].numpy()
+            k1 = batch["image1"]["keypoints"][b][m0[b][valid]].numpy()
+            ok.append(
+                float(
+                    homography_corner_error(
+                        k0, k1, batch["H_1from0"][b].numpy(), batch["image0"]["image_size"][b]
+                    )
+                    < 3
+                )
+            )
+        metrics["H_acc@3px"] = torch.tensor(ok).mean()
+    return metrics
+
+
+def homography_corner_error(k0: np.ndarray, k1: np.ndarray, H_gt: np.ndarray, size) -> float:
+    if len(k0) < 4:
+        return math.inf
+    H, _ = cv2.findHomography(k0, k1, cv2.USAC_MAGSAC, 3.0, maxIters=2000, confidence=0.9999)
+    if H is None:
+        return math.inf
+    w, h = (float(v) for v in size)
+    corners = np.array([[0, 0, 1], [w, 0, 1], [w, h, 1], [0, h, 1]], np.float64)
+
+    def warp(M):
+        p = corners @ M.T
+        return p[:, :2] / p[:, 2:]
+
+    return float(np.linalg.norm(warp(H) - warp(H_gt), axis=1).mean())
+
+
+@torch.no_grad()
+def validate(model, dataset, conf: dict, device, loss_fn) -> dict:
+    model.train()  # full-depth training outputs, no pruning; no dropout in the model
+    totals: dict[str, float] = {}
+    batch_size = conf.get("val_batch_size", 8)
+    count = 0
+    for start in range(0, len(dataset), batch_size):
+        batch = to_device(
+            collate([dataset[i] for i in range(start, min(start + batch_size, len(dataset)))]),
+            device,
+        )
+        with autocast(device, conf["precision"]):
+            outputs = model(batch)
+        _, metrics = loss_fn(outputs, batch)
+        metrics.update(
+            match_metrics(
+                outputs["log_assignments"][-1].cpu(),
+                to_device(batch, "cpu"),
+                model.conf["filter_threshold"],
+            )
+        )
+        n = batch["gt_matches0"].shape[0]
+        for k, v in metrics.items():
+            totals[k] = totals.get(k, 0.0) + float(v) * n
+        count += n
+    return {k: v / count for k, v in totals.items()}
+
+
+# ---------------------------------------------------------------------------------------------
+# Checkpoints and logs
+# ---------------------------------------------------------------------------------------------
+def save_atomic(obj, path: Path) -> None:
+    """torch.save to a temporary file, then rename: a checkpoint is never half-written."""
+    tmp = path.with_suffix(path.suffix + ".tmp")
+    torch.save(obj, tmp)
+    os.replace(tmp, path)
+
+
+def export_weights(model: MambaGlue, path: Path) -> Path:
+    """The shippable file: state dict + the architecture conf it needs."""
+    conf = {k: v for k, v in model.conf.items() if k != "weights"}
+    save_atomic({"model": model.state_dict(), "conf": conf}, path)
+    return path
+
+
+class MetricsLog:
+    """`metrics.csv` in long form (step, stage, split, name, value) and a PNG of the curves."""
+
+    def __init__(self, output: Path, resume_step: int | None):
+        self.path = output / "metrics.csv"
+        rows = []
+        if resume_step is not None and self.path.exists():
+            with open(self.path) as f:
+                rows = [r for r in csv.DictReader(f) if int(r["step"]) <= resume_step]
+        self.rows = rows
+        self._write_all()
+
+    def _write_all(self):
+        tmp = self.path.with_suffix(".tmp")
+        with open(tmp, "w", newline="") as f:
+            writer = csv.DictWriter(f, ["step", "stage", "split", "name", "value"])
+            writer.writeheader()
+            writer.writerows(self.rows)
+        os.replace(tmp, self.path)
+
+    def add(self, step: int, stage: str, split: str, metrics: dict) -> None:
+        for name, value in metrics.items():
+            self.rows.append(
+                {
+                    "step": step,
+                    "stage": stage,
+                    "split": split,
+                    "name": name,
+                    "value": f"{float(value):.6g}",
+                }
+            )
+        self._write_all()
+
+    def plot(self, path: Path) -> None:
+        import matplotlib
+
+        matplotlib.use("Agg")
+        import matplotlib.pyplot as plt
+
+        names = sorted({r["name"] for r in self.rows})
+        cols = 3
+        rows_count = math.ceil(len(names) / cols)
+        fig, axes = plt.subplots(rows_count, cols, figsize=(12, 3 * rows_count), squeeze=False)
+        for ax, name in zip(axes.flat, names, strict=False):
+            for split in ("train", "val"):
+                rows = [r for r in self.rows if r["name"] == name and r["split"] == split]
+                if rows:
+                    ax.plot(
+                        [int(r["step"]) for r in rows],
+                        [float(r["value"]) for r in rows],
+                        label=split,
+                        marker="." if split == "val" else None,
+                    )
+            ax.set_title(name)
+            ax.legend()
+        for ax in list(axes.flat)[len(names) :]:
+            ax.axis("off")
+        fig.tight_layout()
+        fig.savefig(path, dpi=80)
+        plt.close(fig)
+
+
+# ---------------------------------------------------------------------------------------------
+# The loop
+# ---------------------------------------------------------------------------------------------
+def learning_rate(stage: dict, local_step: int) -> float:
+    """Linear warm-up, then cosine decay to a tenth over the stage."""
+    if local_step < stage.get("warmup", 0):
+        return stage["lr"] * (local_step + 1) / stage["warmup"]
+    progress = local_step / max(stage["steps"], 1)
+    return stage["lr"] * (0.1 + 0.9 * 0.5 * (1 + math.cos(math.pi * progress)))
+
+
+def stage_parameters(model: MambaGlue, stage: dict) -> list[torch.nn.Parameter]:
+    """Stage `confidence` trains only the confidence heads; the rest trains everything else."""
+    confidence = stage["loss"] == "confidence"
+    params = []
+    for name, param in model.named_parameters():
+        trainable = name.startswith("confidence.") == confidence
+        param.requires_grad_(trainable)
+        if trainable:
+            params.append(param)
+    return params
+
+
+def train(conf: dict, output: Path, resume: bool = False, device: str | None = None) -> Path:
+    """Run (or resume) the training described by `conf` into `output`; returns the weights."""
+    output.mkdir(parents=True, exist_ok=True)
+    device = torch.device(device or ("cuda" if torch.cuda.is_available() else "cpu"))
+    checkpoint_path = output / "checkpoint.pth"
+    torch.manual_seed(conf["seed"])
+    model = build_model(conf["model"]).to(device)
+    step, optimizer_state = 0, None
+    if resume and checkpoint_path.exists():
+        checkpoint = torch.load(checkpoint_path, map_location=device, weights_only=False)
+        model.load_state_dict(checkpoint["model"])
+        step, optimizer_state = checkpoint["step"], checkpoint["optimizer"]
+        logger.info("Resuming %s at step %d", output, step)
+    elif resume:
+        logger.info("No checkpoint in %s: starting from scratch", output)
+    with open(output / "conf.yaml", "w") as f:
+        yaml.safe_dump(conf, f, sort_keys=False)
+    log = MetricsLog(output, step if resume else None)
+    kinds = sorted({s["data"] for s in conf["stages"]})
+    build_caches(conf, kinds, conf.get("cache_workers", 1))
+    max_kpts = max(conf["data"][k]["max_keypoints"] for k in kinds)
+    train_sets = {
+        k: CachedPairs(cache_paths(conf, k, "train"), max_kpts, conf["data"][k]["train_pairs"])
+        for k in kinds
+    }
+    val_sets = {
+        k: CachedPairs(cache_paths(conf, k, "val"), max_kpts, conf["data"][k]["val_pairs"])
+        for k in kinds
+    }
+    total = sum(s["steps"] for s in conf["stages"])
+    progress = tqdm(total=total, initial=step, desc=output.name, smoothing=0.05)
+    stage_start = 0
+    for stage in conf["stages"]:
+        stage_end = stage_start + stage["steps"]
+        if step >= stage_end:
+            stage_start = stage_end
+            continue
+        params = stage_parameters(model, stage)
+        optimizer = torch.optim.AdamW(params, lr=stage["lr"], weight_decay=0.0)
+        if optimizer_state is not None and optimizer_state.get("stage") == stage["name"]:
+            optimizer.load_state_dict(optimizer_state["state"])
+        optimizer_state = None
+        loss_fn = LOSSES[stage["loss"]]
+        dataset = train_sets[stage["data"]]
+        model.train()
+        while step < stage_end:
+            local = step - stage_start
+            for group in optimizer.param_groups:
+                group["lr"] = learning_rate(stage, local)
+            indices = batch_indices(conf["seed"], local, stage["batch_size"], len(dataset))
+            batch = to_device(collate([dataset[i] for i in indices]), device)
+            started = time.perf_counter()
+            with autocast(device, conf["precision"]):
+                outputs = model(batch)
+                loss, metrics = loss_fn(outputs, batch)
+            optimizer.zero_grad(set_to_none=True)
+            loss.backward()
+            torch.nn.utils.clip_grad_norm_(params, 1.0)
+            optimizer.step()
+            step += 1
+            progress.update(1)
+            progress.set_postfix(stage=stage["name"], loss=f"{float(loss):.3f}")
+            if step % conf.get("log_every", 10) == 0:
+                metrics["lr"] = optimizer.param_groups[0]["lr"]
+                metrics["seconds_per_step"] = time.perf_counter() - started
+                log.add(step, stage["name"], "train", metrics)
+            if step % conf["validate_every"] == 0 or step == stage_end:
+                model.eval()
+                val = validate(model, val_sets[stage["data"]], conf, device, loss_fn)
+                model.train()
+                log.add(step, stage["name"], "val", val)
+                logger.info(
+                    "step %d %s val: %s",
+                    step,
+                    stage["name"],
+                    ", ".join(f"{k}={v:.4g}" for k, v in val.items()),
+                )
+                log.plot(output / "curves.png")
+            if step % conf["checkpoint_every"] == 0 or step == stage_end:
+                save_atomic(
+                    {
+                        "model": model.state_dict(),
+                        "step": step,
+                        "conf": conf,
+                        "optimizer": {"stage": stage["name"], "state": optimizer.state_dict()},
+                    },
+                    checkpoint_path,
+                )
+        stage_start = stage_end
+    progress.close()
+    log.plot(output / "curves.png")
+    return export_weights(model, output / "weights.pth")
+
+
+def main(argv: list[str] | None = None) -> Path:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    parser.add_argument(
+        "--conf",
+        required=True,
+        help=f"training YAML, e.g. {CONFIG_DIR / 'train' / 'mambaglue_sift.yaml'}",
+    )
+    parser.add_argument("--output", required=True, type=Path)
+    parser.add_argument("--resume", action="store_true", help="continue from the checkpoint")
+    parser.add_argument("--device", default=None, help="cpu | cuda (default: cuda if present)")
+    parser.add_argument("--threads", type=int, default=None, help="torch CPU threads")
+    parser.add_argument(
+        "--set",
+        dest="overrides",
+        nargs="*",
+        default=[],
+        help="conf overrides, e.g. stages.0.steps=20",
+    )
+    args = parser.parse_args(argv)
+    logging.basicConfig(level=logging.INFO, format="%(asctime)s %(levelname)s %(message)s")
+    if args.threads:
+        torch.set_num_threads(args.threads)
+    conf = load_conf(args.conf, args.overrides)
+    return train(conf, args.output, args.resume, args.device)

@@ -1,0 +1,1 @@
+"""Pipelines composed from the steps of mambaglue_loc (e.g. `python -m pipelines.aachen`)."""
