@@ -359,11 +359,25 @@ class MambaGlue(nn.Module):
             raise ValueError(f"Unknown MambaGlue conf keys: {sorted(unknown)}")
         if features is not None and features not in FEATURES:
             raise ValueError(f"Unknown features {features!r}; shipped: {sorted(FEATURES)}")
-        self.conf = conf = {**self.default_conf, **FEATURES.get(features, {}), **conf}
+        user_conf = conf
+        conf = {**self.default_conf, **FEATURES.get(features, {}), **user_conf}
         if conf["mixer"] not in ("mamba_attention", "attention"):
             raise ValueError(f"mixer must be 'mamba_attention' or 'attention': {conf['mixer']!r}")
+        self.conf = conf
         if features is not None and conf["weights"] is None:
             conf["weights"] = f"{self.preset_name}_{features}"
+        checkpoint = None
+        if conf["weights"] is not None:
+            # A weights file carries its architecture: keys the caller did not set follow it.
+            checkpoint = self._read_weights(conf["weights"])
+            saved = checkpoint.get("conf", {})
+            for key in ARCHITECTURE_KEYS:
+                if (
+                    key in saved
+                    and key not in user_conf
+                    and key not in ("mixer", "confidence_head")
+                ):
+                    conf[key] = saved[key]
         dim, n_layers = conf["descriptor_dim"], conf["n_layers"]
         head_dim = dim // conf["num_heads"]
         self.input_proj = (
@@ -385,8 +399,8 @@ class MambaGlue(nn.Module):
         self.register_buffer("tie_break", tie_break, persistent=False)
         thresholds = [self.confidence_threshold(i) for i in range(n_layers)]
         self.register_buffer("confidence_thresholds", torch.tensor(thresholds), persistent=False)
-        if conf["weights"] is not None:
-            self.load_weights(conf["weights"])
+        if checkpoint is not None:
+            self._load_checkpoint(checkpoint)
 
     @property
     def preset_name(self) -> str:
@@ -397,7 +411,8 @@ class MambaGlue(nn.Module):
         return min(max(0.8 + 0.1 * math.exp(-4.0 * layer_index / self.conf["n_layers"]), 0), 1)
 
     # -- weights --------------------------------------------------------------------------
-    def load_weights(self, weights: str | Path) -> None:
+    @staticmethod
+    def _read_weights(weights: str | Path) -> dict:
         path = Path(weights)
         if not path.suffix:
             path = WEIGHTS_DIR / f"{weights}.pth"
@@ -407,6 +422,15 @@ class MambaGlue(nn.Module):
                 "`python -m mambaglue_loc.train`, or pass weights=None for a random model."
             )
         checkpoint = torch.load(path, map_location="cpu", weights_only=True)
+        checkpoint["path"] = path
+        return checkpoint
+
+    def load_weights(self, weights: str | Path) -> None:
+        """Load a weights file (a shipped name or a path) that fits this model's conf."""
+        self._load_checkpoint(self._read_weights(weights))
+
+    def _load_checkpoint(self, checkpoint: dict) -> None:
+        path = checkpoint["path"]
         saved_conf = checkpoint.get("conf", {})
         differ = {
             k: (saved_conf[k], self.conf[k])
@@ -483,15 +507,22 @@ class MambaGlue(nn.Module):
             return self._forward_train(im0, im1)
         return self._forward_inference(im0, im1)
 
-    def _embed(self, im: dict):
-        mask = None if bool(im["mask"].all()) else im["mask"]
-        return self.input_proj(im["desc"]), self.posenc(im["geometry"]), mask
+    def _embed(self, im0: dict, im1: dict):
+        """States, positional encodings, and masks (None when neither image has padding)."""
+        padded = not (bool(im0["mask"].all()) and bool(im1["mask"].all()))
+        return [
+            (
+                self.input_proj(im["desc"]),
+                self.posenc(im["geometry"]),
+                im["mask"] if padded else None,
+            )
+            for im in (im0, im1)
+        ]
 
     def _forward_train(self, im0: dict, im1: dict) -> dict:
         """Full depth, no pruning: the log assignment and confidence logits of every layer,
         rows and columns in the input order (for deep supervision)."""
-        x0, enc0, mask0 = self._embed(im0)
-        x1, enc1, mask1 = self._embed(im1)
+        (x0, enc0, mask0), (x1, enc1, mask1) = self._embed(im0, im1)
         inv0, inv1 = im0["order"].argsort(1), im1["order"].argsort(1)
         log_assignments, confidences0, confidences1 = [], [], []
         for i, layer in enumerate(self.layers):
@@ -515,8 +546,7 @@ class MambaGlue(nn.Module):
                 {k: v[:, im["mask"][0]] if k != "order" else v for k, v in im.items()}
                 for im in (im0, im1)
             )
-        x0, enc0, mask0 = self._embed(im0)
-        x1, enc1, mask1 = self._embed(im1)
+        (x0, enc0, mask0), (x1, enc1, mask1) = self._embed(im0, im1)
         m, n = x0.shape[1], x1.shape[1]
         ind0 = torch.arange(m, device=x0.device)[None].expand(b, -1)
         ind1 = torch.arange(n, device=x0.device)[None].expand(b, -1)

@@ -174,7 +174,9 @@ def _homography_pair(photos: PhotoCache, rng: np.random.Generator, conf: dict, e
         cv2.warpPerspective(photo, H, size, flags=cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP)
         for H in (H0, H1)
     ]
-    images = [photometric(im, rng, conf["night_probability"]) for im in images]
+    # Optional per-image `night_probabilities` (the evaluation forces night on image 1 only).
+    night = conf.get("night_probabilities", (conf["night_probability"],) * 2)
+    images = [photometric(im, rng, p) for im, p in zip(images, night, strict=True)]
     feats = [extract(extractor, im, conf["max_keypoints"]) for im in images]
     H_1from0 = np.linalg.inv(H1) @ H0
     gt0, gt1 = matches_from_homography(
@@ -193,14 +195,26 @@ def _homography_pair(photos: PhotoCache, rng: np.random.Generator, conf: dict, e
 # Rendered scene pairs
 # ---------------------------------------------------------------------------------------------
 def scene_pair(scenes: dict, index: int, seed: int, conf: dict, extractor: SIFT):
+    """Two nearby views of scene number index // pairs_per_scene (cycling through the seeds);
+    resampled (same generator) until they share enough matches."""
     from .. import synthetic
 
     rng = np.random.default_rng([seed, index])
-    scene_seed = int(conf["scene_seeds"][index % len(conf["scene_seeds"])])
+    seeds = conf["scene_seeds"]
+    scene_seed = int(seeds[(index // conf["pairs_per_scene"]) % len(seeds)])
     if scene_seed not in scenes:
-        scenes.clear()  # one scene in memory at a time
+        scenes.clear()  # one scene in memory at a time; consecutive indices share it
         scenes[scene_seed] = synthetic.build_scene(scene_seed, conf.get("scene_conf"))
-    scene = scenes[scene_seed]
+    for _ in range(10):
+        pair = _scene_pair(scenes[scene_seed], rng, conf, extractor)
+        if (pair[1] >= 0).sum() >= conf["min_matches"]:
+            break
+    return pair
+
+
+def _scene_pair(scene, rng: np.random.Generator, conf: dict, extractor: SIFT):
+    from .. import synthetic
+
     w, h = conf["image_size"]
     K = synthetic.intrinsics(w, h, conf["focal"])
     pose0 = synthetic.sample_camera_poses(scene, 1, rng)[0]
@@ -249,8 +263,10 @@ def build_cache(
     file, skipping those already there (so a killed build resumes)."""
     path = shard_path(path, shard, num_shards)
     path.parent.mkdir(parents=True, exist_ok=True)
-    with h5py.File(path, "a") as f:
-        done = {int(k) for k in f.keys() if f[k].attrs.get("complete", False)}
+    done = set()
+    if path.exists():  # read-only first: concurrent trainers may share a finished cache
+        with h5py.File(path, "r") as f:
+            done = {int(k) for k in f.keys() if f[k].attrs.get("complete", False)}
     todo = [i for i in range(shard, num_pairs, num_shards) if i not in done]
     if not todo:
         return path

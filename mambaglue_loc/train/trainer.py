@@ -277,8 +277,18 @@ def stage_parameters(model: MambaGlue, stage: dict) -> list[torch.nn.Parameter]:
     return params
 
 
-def train(conf: dict, output: Path, resume: bool = False, device: str | None = None) -> Path:
-    """Run (or resume) the training described by `conf` into `output`; returns the weights."""
+def train(
+    conf: dict,
+    output: Path,
+    resume: bool = False,
+    device: str | None = None,
+    stop_after: int | None = None,
+    max_minutes: float | None = None,
+) -> Path | None:
+    """Run (or resume) the training described by `conf` into `output`; returns the weights,
+    or None when it stopped early (at global step `stop_after` or after `max_minutes`) with a
+    checkpoint that `resume=True` continues from."""
+    deadline = None if max_minutes is None else time.monotonic() + 60 * max_minutes
     output.mkdir(parents=True, exist_ok=True)
     device = torch.device(device or ("cuda" if torch.cuda.is_available() else "cpu"))
     checkpoint_path = output / "checkpoint.pth"
@@ -296,16 +306,21 @@ def train(conf: dict, output: Path, resume: bool = False, device: str | None = N
         yaml.safe_dump(conf, f, sort_keys=False)
     log = MetricsLog(output, step if resume else None)
     kinds = sorted({s["data"] for s in conf["stages"]})
-    build_caches(conf, kinds, conf.get("cache_workers", 1))
     max_kpts = max(conf["data"][k]["max_keypoints"] for k in kinds)
-    train_sets = {
-        k: CachedPairs(cache_paths(conf, k, "train"), max_kpts, conf["data"][k]["train_pairs"])
-        for k in kinds
-    }
-    val_sets = {
-        k: CachedPairs(cache_paths(conf, k, "val"), max_kpts, conf["data"][k]["val_pairs"])
-        for k in kinds
-    }
+    datasets: dict[str, dict[str, CachedPairs]] = {}
+
+    def pairs(kind: str, split: str) -> CachedPairs:
+        """A cache, built when a stage first needs it (a finished one is only read)."""
+        if kind not in datasets:
+            build_caches(conf, [kind], conf.get("cache_workers", 1))
+            datasets[kind] = {
+                s: CachedPairs(
+                    cache_paths(conf, kind, s), max_kpts, conf["data"][kind][f"{s}_pairs"]
+                )
+                for s in ("train", "val")
+            }
+        return datasets[kind][split]
+
     total = sum(s["steps"] for s in conf["stages"])
     progress = tqdm(total=total, initial=step, desc=output.name, smoothing=0.05)
     stage_start = 0
@@ -320,7 +335,7 @@ def train(conf: dict, output: Path, resume: bool = False, device: str | None = N
             optimizer.load_state_dict(optimizer_state["state"])
         optimizer_state = None
         loss_fn = LOSSES[stage["loss"]]
-        dataset = train_sets[stage["data"]]
+        dataset = pairs(stage["data"], "train")
         model.train()
         while step < stage_end:
             local = step - stage_start
@@ -338,14 +353,14 @@ def train(conf: dict, output: Path, resume: bool = False, device: str | None = N
             optimizer.step()
             step += 1
             progress.update(1)
-            progress.set_postfix(stage=stage["name"], loss=f"{float(loss):.3f}")
+            progress.set_postfix(stage=stage["name"], loss=f"{float(loss.detach()):.3f}")
             if step % conf.get("log_every", 10) == 0:
                 metrics["lr"] = optimizer.param_groups[0]["lr"]
                 metrics["seconds_per_step"] = time.perf_counter() - started
                 log.add(step, stage["name"], "train", metrics)
             if step % conf["validate_every"] == 0 or step == stage_end:
                 model.eval()
-                val = validate(model, val_sets[stage["data"]], conf, device, loss_fn)
+                val = validate(model, pairs(stage["data"], "val"), conf, device, loss_fn)
                 model.train()
                 log.add(step, stage["name"], "val", val)
                 logger.info(
@@ -355,7 +370,8 @@ def train(conf: dict, output: Path, resume: bool = False, device: str | None = N
                     ", ".join(f"{k}={v:.4g}" for k, v in val.items()),
                 )
                 log.plot(output / "curves.png")
-            if step % conf["checkpoint_every"] == 0 or step == stage_end:
+            interrupt = step == stop_after or (deadline is not None and time.monotonic() > deadline)
+            if step % conf["checkpoint_every"] == 0 or step == stage_end or interrupt:
                 save_atomic(
                     {
                         "model": model.state_dict(),
@@ -365,6 +381,10 @@ def train(conf: dict, output: Path, resume: bool = False, device: str | None = N
                     },
                     checkpoint_path,
                 )
+            if interrupt:
+                progress.close()
+                logger.info("Stopped at step %d; continue with --resume", step)
+                return None
         stage_start = stage_end
     progress.close()
     log.plot(output / "curves.png")
@@ -383,6 +403,12 @@ def main(argv: list[str] | None = None) -> Path:
     parser.add_argument("--device", default=None, help="cpu | cuda (default: cuda if present)")
     parser.add_argument("--threads", type=int, default=None, help="torch CPU threads")
     parser.add_argument(
+        "--max_minutes",
+        type=float,
+        default=None,
+        help="stop (with a checkpoint) after this wall time; --resume goes on",
+    )
+    parser.add_argument(
         "--set",
         dest="overrides",
         nargs="*",
@@ -394,4 +420,4 @@ def main(argv: list[str] | None = None) -> Path:
     if args.threads:
         torch.set_num_threads(args.threads)
     conf = load_conf(args.conf, args.overrides)
-    return train(conf, args.output, args.resume, args.device)
+    return train(conf, args.output, args.resume, args.device, max_minutes=args.max_minutes)

@@ -24,7 +24,7 @@ data:
     negative_threshold: 5.0
     min_matches: 16
     train_pairs: 2000
-    val_pairs: 200
+    val_pairs: 96
   scenes:
     scene_seeds: [101, 102, 103, 104, 105, 106, 107, 108]
     val_scene_seeds: [201, 202]
@@ -35,30 +35,31 @@ data:
     positive_threshold: 3.0
     negative_threshold: 5.0
     min_matches: 16
-    train_pairs: 800
-    val_pairs: 100
+    pairs_per_scene: 50
+    train_pairs: 400
+    val_pairs: 60
 stages:
   - name: matching
     loss: matching
     data: homography
-    steps: 1200
+    steps: 900
     batch_size: 4
     lr: 3.0e-4
     warmup: 100
   - name: scenes
     loss: matching
     data: scenes
-    steps: 300
+    steps: 200
     batch_size: 4
     lr: 1.0e-4
     warmup: 0
   - name: confidence
     loss: confidence
     data: homography
-    steps: 200
+    steps: 150
     batch_size: 4
     lr: 1.0e-3
     warmup: 0
-validate_every: 200
+validate_every: 150
 checkpoint_every: 50
 precision: bf16

@@ -1,0 +1,1 @@
+"""Benchmarks (measurements, not tests): `python -m mambaglue_loc.benchmark.latency`."""

@@ -1,0 +1,543 @@
+"""Latency per pair of MambaGlue vs the LightGlue preset, 256 to 4096 keypoints (issue 3).
+
+    python -m mambaglue_loc.benchmark.latency [--sizes 256 512 1024 2048 4096] [--repeats 5]
+        [--threads T] [--device cpu [cuda]] [--precision fp32 bf16] [--output docs/latency.md]
+
+One real pair (two nearby views of a synthetic plaza, OpenCV SIFT) is cut to exactly K
+keypoints per image: the K strongest, which is what `SIFT(max_keypoints=K)` returns, padded by
+jittered copies when fewer are found. Both presets get the training conf's model size and run
+at full depth and with the exit test; configurations are interleaved (each repeat times all of
+them, alternating direction) after a warm-up, under `torch.inference_mode`, and the report
+gives medians and IQRs. The Mamba and self-attention branches are also timed alone, with the
+exponent p of t ~ K^p fitted on log-log. The report goes between per-device markers of the
+output markdown (reruns replace it), the plot next to it in images/. See docs/latency.md.
+"""
+
+from __future__ import annotations
+
+import argparse
+import logging
+import platform
+import shlex
+import subprocess
+import sys
+import time
+from collections.abc import Callable
+from datetime import date
+from pathlib import Path
+
+import cv2
+import numpy as np
+import torch
+from tqdm import tqdm
+
+from ..extractors import SIFT
+from ..io import atomic_output, write_text_atomic
+from ..matchers.learned import PRESETS
+from ..models.mambaglue import FEATURES, WEIGHTS_DIR, MambaGlue
+from ..precision import autocast, cpu_has_bf16
+from ..presets import load_preset
+from ..synthetic import build_scene, intrinsics, render_view, sample_camera_poses
+
+logger = logging.getLogger(__name__)
+
+FEATURES_NAME = "sift"
+IMAGE_SIZE = (1280, 960)  # (w, h): enough texture for 4096 SIFT keypoints per view
+MODES = {
+    "full": {"depth_confidence": -1, "width_confidence": -1},
+    "exit": {},  # the model's exit test and pruning defaults (0.95 / 0.99)
+}
+default_conf = {
+    "sizes": [256, 512, 1024, 2048, 4096],
+    "repeats": 5,
+    "warmup": 1,
+    "threads": None,  # None: torch's default (OMP_NUM_THREADS)
+    "devices": ["cpu", "cuda"] if torch.cuda.is_available() else ["cpu"],
+    "precisions": ["fp32", "bf16"],  # non-fp32 ones are timed at full depth against fp32
+    "seed": 0,
+    "budget_s": 40.0,  # per size and device: fewer repeats (>= MIN_REPEATS) for slow sizes
+    "image_size": IMAGE_SIZE,
+    "scene_conf": None,  # synthetic scene overrides (tests use a tiny one)
+}
+MIN_REPEATS = 3
+MARKER = "<!-- latency:{device}:{edge} -->"
+PLOT_LINK = "images/latency{suffix}.png"
+
+
+# ---------------------------------------------------------------------------------------------
+# Inputs: one real SIFT pair, exactly K keypoints per image.
+# ---------------------------------------------------------------------------------------------
+def render_pair(
+    seed: int = 0, size: tuple[int, int] = IMAGE_SIZE, scene_conf: dict | None = None
+) -> list[np.ndarray]:
+    """Two grayscale views of plaza `seed`, 0.5-2.5 m and up to 12 degrees apart (overlapping,
+    so that a trained model finds matches and its exit test has something to be confident of)."""
+    scene = build_scene(seed, scene_conf)
+    rng = np.random.default_rng(seed)
+    reference = sample_camera_poses(scene, 1, rng)
+    nearby = sample_camera_poses(scene, 1, rng, near=reference)
+    w, h = size
+    K = intrinsics(w, h, 550.0 * w / 640)
+    views = [render_view(scene, K, pose, w, h, rng=rng)[0] for pose in (reference[0], nearby[0])]
+    return [cv2.cvtColor(view, cv2.COLOR_RGB2GRAY) for view in views]
+
+
+def exact_size(
+    features: dict[str, np.ndarray], k: int, image_size: tuple[int, int], rng: np.random.Generator
+) -> dict[str, np.ndarray]:
+    """Exactly `k` keypoints: the `k` strongest (features come strongest first), or all of them
+    padded by copies jittered by ~1 px with slightly perturbed (still RootSIFT-like) descriptors."""
+    n = len(features["keypoints"])
+    if n == 0:
+        raise ValueError("No SIFT keypoints in the benchmark image: cannot build inputs")
+    if n >= k:
+        return {key: value[:k] for key, value in features.items()}
+    pad = {key: value[rng.integers(0, n, size=k - n)] for key, value in features.items()}
+    jitter = rng.normal(0, 1.0, pad["keypoints"].shape)
+    pad["keypoints"] = np.clip(pad["keypoints"] + jitter, 0, np.asarray(image_size) - 1)
+    desc = np.clip(pad["descriptors"] + rng.normal(0, 0.02, pad["descriptors"].shape), 0, None)
+    pad["descriptors"] = desc / (np.linalg.norm(desc, axis=1, keepdims=True) + 1e-6)
+    return {
+        key: np.concatenate([features[key], pad[key].astype(features[key].dtype)])
+        for key in features
+    }
+
+
+def build_inputs(
+    sizes: list[int],
+    seed: int = 0,
+    image_size: tuple[int, int] = IMAGE_SIZE,
+    scene_conf: dict | None = None,
+) -> dict[int, list[dict[str, np.ndarray]]]:
+    """`{K: [features0, features1]}` with exactly K keypoints each, from one rendered pair."""
+    images = render_pair(seed, image_size, scene_conf)
+    sift_conf = {k: v for k, v in load_preset("extractors", "sift")["model"].items() if k != "name"}
+    extractor = SIFT({**sift_conf, "max_keypoints": max(sizes)})
+    features = [extractor(image) for image in images]
+    logger.info("SIFT found %s keypoints", [len(f["keypoints"]) for f in features])
+    rng = np.random.default_rng(seed)
+    return {k: [exact_size(f, k, image_size, rng) for f in features] for k in sorted(sizes)}
+
+
+def model_input(
+    pair: list[dict[str, np.ndarray]], image_size: tuple[int, int], device: str
+) -> dict[str, dict[str, torch.Tensor]]:
+    """A batch of one pair in the model's (LightGlue's) layout."""
+
+    def image(features: dict[str, np.ndarray]) -> dict[str, torch.Tensor]:
+        tensors = {
+            key: torch.from_numpy(features[key]).float()[None].to(device)
+            for key in ("keypoints", "descriptors", "scales", "oris")
+        }
+        return {**tensors, "image_size": torch.tensor([image_size], device=device).float()}
+
+    return {"image0": image(pair[0]), "image1": image(pair[1])}
+
+
+# ---------------------------------------------------------------------------------------------
+# Models and timing.
+# ---------------------------------------------------------------------------------------------
+def model_conf() -> dict:
+    """The model size both presets are trained at (configs/train/sift.yaml, `model:`)."""
+    conf = load_preset("train", "sift")["model"]
+    return {k: v for k, v in conf.items() if k not in ("features", "preset")}
+
+
+def build_model(preset: str, mode: str, seed: int = 0) -> tuple[MambaGlue, str]:
+    """The preset in a mode, with its shipped weights if they exist, else seeded random ones
+    (the same for both modes); returns the model and "shipped" or "random"."""
+    cls, conf = PRESETS[preset], {**model_conf(), **MODES[mode]}
+    if (WEIGHTS_DIR / f"{preset}_{FEATURES_NAME}.pth").exists():
+        return cls(features=FEATURES_NAME, **conf).eval(), "shipped"
+    with torch.random.fork_rng(devices=[]):
+        torch.manual_seed(seed)
+        return cls(**FEATURES[FEATURES_NAME], **conf, weights=None).eval(), "random"
+
+
+def synchronizer(device: str) -> Callable[[], None]:
+    return torch.cuda.synchronize if torch.device(device).type == "cuda" else (lambda: None)
+
+
+def time_interleaved(
+    runs: dict,
+    repeats: int,
+    warmup: int,
+    synchronize: Callable[[], None],
+    budget_s: float | None = None,
+) -> tuple[dict, dict]:
+    """Seconds per call of each run, the runs interleaved (forward, then backward order) so that
+    drifts of the machine's load or clock hit all of them alike; also each run's last output.
+    With `budget_s`, the repeats are cut (to no fewer than MIN_REPEATS) so that the timed rounds
+    take about that long, judged from the warm-up round: the largest sizes stay affordable."""
+    outputs = {}
+    start = time.perf_counter()
+    for _ in range(warmup):
+        for key, run in runs.items():
+            outputs[key] = run()
+    synchronize()
+    if budget_s and warmup:
+        round_s = (time.perf_counter() - start) / warmup
+        repeats = min(repeats, max(MIN_REPEATS, int(budget_s / max(round_s, 1e-9))))
+    times: dict = {key: [] for key in runs}
+    keys = list(runs)
+    for repeat in range(repeats):
+        for key in keys if repeat % 2 == 0 else keys[::-1]:
+            synchronize()
+            start = time.perf_counter()
+            outputs[key] = runs[key]()
+            synchronize()
+            times[key].append(time.perf_counter() - start)
+    return times, outputs
+
+
+def agreement(matches: torch.Tensor, reference: torch.Tensor) -> dict[str, float | None]:
+    """Fraction of identical `matches0` entries: over all keypoints, and over those matched in
+    either run (None when neither run matched anything)."""
+    same = matches == reference
+    matched = (matches > -1) | (reference > -1)
+    return {
+        "identical": float(same.float().mean()) if same.numel() else None,
+        "identical_matched": float(same[matched].float().mean()) if matched.any() else None,
+    }
+
+
+def summarize(seconds: list[float]) -> dict[str, float]:
+    """Median and quartiles in milliseconds."""
+    q1, median, q3 = np.percentile(1000 * np.asarray(seconds), [25, 50, 75])
+    return {"median": float(median), "q1": float(q1), "q3": float(q3)}
+
+
+def fit_exponent(sizes: list[int], milliseconds: list[float]) -> float | None:
+    """p of t ~ K^p, least squares on log-log; None with fewer than two sizes."""
+    if len(sizes) < 2:
+        return None
+    return float(np.polyfit(np.log(sizes), np.log(milliseconds), 1)[0])
+
+
+def usable_precisions(device: str, precisions: list[str]) -> list[str]:
+    """fp32 first, then the others that really run on `device` (autocast would silently fall
+    back to fp32 for bf16 on a CPU without AMX / AVX-512-BF16, or fp16 on a CPU)."""
+    usable = ["fp32"]
+    for precision in precisions:
+        if precision == "fp32":
+            continue
+        cuda = torch.device(device).type == "cuda"
+        if cuda or (precision == "bf16" and cpu_has_bf16()):
+            usable.append(precision)
+        else:
+            logger.warning("Skipping %s on %s: no native support", precision, device)
+    return usable
+
+
+def run_model(net: MambaGlue, data: dict, device: str, precision: str) -> dict:
+    with autocast(device, precision):
+        return net(data)
+
+
+def benchmark_device(device: str, inputs: dict, conf: dict) -> dict:
+    """All rows for one device: per size, every preset x mode at fp32 and, at full depth, the
+    other precisions; then the branches alone."""
+    image_size = tuple(conf["image_size"])
+    models, weights = {}, {}
+    for preset in PRESETS:
+        for mode in MODES:
+            net, weights[preset] = build_model(preset, mode, conf["seed"])
+            models[preset, mode] = net.to(device)
+    precisions = usable_precisions(device, conf["precisions"])
+    sync, rows = synchronizer(device), []
+    for size, pair in tqdm(inputs.items(), desc=f"latency {device}"):
+        data = model_input(pair, image_size, device)
+        runs = {
+            (preset, mode, precision): (
+                lambda net=net, data=data, precision=precision: run_model(
+                    net, data, device, precision
+                )
+            )
+            for (preset, mode), net in models.items()
+            for precision in precisions
+            if precision == "fp32" or mode == "full"
+        }
+        times, outputs = time_interleaved(
+            runs, conf["repeats"], conf["warmup"], sync, conf["budget_s"]
+        )
+        for preset, mode, precision in runs:
+            out = outputs[preset, mode, precision]
+            reference = outputs[preset, mode, "fp32"]["matches0"]
+            rows.append(
+                {
+                    "size": size,
+                    "preset": preset,
+                    "mode": mode,
+                    "precision": precision,
+                    **summarize(times[preset, mode, precision]),
+                    "stop": int(out["stop"]),
+                    "matches": int((out["matches0"] > -1).sum()),
+                    "repeats": len(times[preset, mode, precision]),
+                    **agreement(out["matches0"], reference),
+                }
+            )
+    branches = time_branches(models["mambaglue", "full"], inputs, image_size, device, conf)
+    return {"device": device, "rows": rows, "branches": branches, "weights": weights}
+
+
+def time_branches(
+    net: MambaGlue, inputs: dict, image_size: tuple[int, int], device: str, conf: dict
+) -> dict:
+    """Median ms of the first layer's Mamba and self-attention branches alone on image0's
+    states (fp32), per size, and the fitted exponent of each."""
+    mixer = net.layers[0].mixer
+    sync, medians = synchronizer(device), {"mamba": {}, "self-attention": {}}
+    for size, pair in inputs.items():
+        image = model_input(pair, image_size, device)["image0"]
+        x, encoding, _ = net._embed(net._prepare(image, "image0"))
+        runs = {
+            "mamba": lambda x=x: mixer.mamba(x, None),
+            "self-attention": lambda x=x, encoding=encoding: mixer.attention(x, encoding, None),
+        }
+        times, _ = time_interleaved(runs, conf["repeats"], conf["warmup"], sync, conf["budget_s"])
+        for name in runs:
+            medians[name][size] = summarize(times[name])["median"]
+    sizes = sorted(inputs)
+    exponents = {name: fit_exponent(sizes, [ms[s] for s in sizes]) for name, ms in medians.items()}
+    return {"milliseconds": medians, "exponents": exponents}
+
+
+# ---------------------------------------------------------------------------------------------
+# Report: markdown section between markers, and the plot.
+# ---------------------------------------------------------------------------------------------
+def cpu_model() -> str:
+    try:
+        out = subprocess.run(["lscpu"], capture_output=True, text=True, check=True).stdout
+    except (OSError, subprocess.CalledProcessError):
+        return platform.processor() or "unknown CPU"
+    for line in out.splitlines():
+        if line.startswith("Model name:"):
+            return line.split(":", 1)[1].strip()
+    return platform.processor() or "unknown CPU"
+
+
+def machine_info(device: str) -> dict[str, str]:
+    info = {
+        "CPU": cpu_model(),
+        "CPU threads (torch)": str(torch.get_num_threads()),
+        "native CPU bf16 (AMX / AVX-512-BF16)": "yes" if cpu_has_bf16() else "no",
+        "torch": torch.__version__,
+        "date": date.today().isoformat(),
+    }
+    if torch.device(device).type == "cuda":
+        info["GPU"] = torch.cuda.get_device_name(device)
+    return info
+
+
+def plot_suffix(device: str) -> str:
+    return "" if device == "cpu" else f"_{device.replace(':', '')}"
+
+
+def _ms(row: dict) -> str:
+    return f"{row['median']:.1f} [{row['q1']:.1f}–{row['q3']:.1f}]"
+
+
+def _pct(fraction: float | None) -> str:
+    return "n/a" if fraction is None else f"{fraction:.1%}"
+
+
+def render_report(result: dict, command: str, info: dict[str, str]) -> str:
+    """The markdown of one device's results (without markers)."""
+    device, rows = result["device"], result["rows"]
+    index = {(r["size"], r["preset"], r["mode"], r["precision"]): r for r in rows}
+    sizes = sorted({r["size"] for r in rows})
+    lines = [f"### {device.upper()}", "", f"Command: `{command}`", ""]
+    lines += [f"- {key}: {value}" for key, value in info.items()]
+    random = sorted(p for p, label in result["weights"].items() if label == "random")
+    lines.append(
+        "- weights: "
+        + (
+            f"**random** for {', '.join(random)} (no shipped weights in mambaglue_loc/weights/): "
+            "timings are valid, but a random model is never confident, so the exit-test rows "
+            "run (nearly) full depth and the match counts mean nothing"
+            if random
+            else "shipped (mambaglue_loc/weights/)"
+        )
+    )
+    full = [index.get((1024, p, "full", "fp32")) for p in PRESETS]
+    if all(full):
+        ratio = full[0]["median"] / full[1]["median"]
+        lines += [
+            "",
+            f"**MambaGlue / LightGlue at 1024 keypoints, full depth, fp32, {device}: "
+            f"{ratio:.2f}×** (target ≤ 1.10×).",
+        ]
+    else:
+        lines += ["", "(1024 keypoints not in --sizes: no ratio at 1024.)"]
+    lines += [
+        "",
+        "Time per pair in ms, median [IQR]; layers run and matches: MambaGlue / LightGlue.",
+        "",
+        "| keypoints | mode | MambaGlue ms | LightGlue ms | ratio | layers run | matches "
+        "| repeats |",
+        "|---:|---|---:|---:|---:|---:|---:|---:|",
+    ]
+    for size in sizes:
+        for mode in MODES:
+            m, g = (index[size, p, mode, "fp32"] for p in PRESETS)
+            lines.append(
+                f"| {size} | {mode} | {_ms(m)} | {_ms(g)} | {m['median'] / g['median']:.2f} "
+                f"| {m['stop']} / {g['stop']} | {m['matches']} / {g['matches']} | {m['repeats']} |"
+            )
+    others = sorted({r["precision"] for r in rows} - {"fp32"})
+    for precision in others:
+        lines += [
+            "",
+            f"{precision} autocast vs fp32, full depth: time, and the fraction of image0's "
+            "`matches0` that are identical, over all keypoints and over those matched by either "
+            "run (n/a: neither matched any).",
+            "",
+            f"| keypoints | model | fp32 ms | {precision} ms | speed-up | identical matches0 "
+            "| identical, matched |",
+            "|---:|---|---:|---:|---:|---:|---:|",
+        ]
+        for size in sizes:
+            for preset in PRESETS:
+                ref = index[size, preset, "full", "fp32"]
+                low = index[size, preset, "full", precision]
+                lines.append(
+                    f"| {size} | {preset} | {_ms(ref)} | {_ms(low)} "
+                    f"| {ref['median'] / low['median']:.2f}× | {_pct(low['identical'])} "
+                    f"| {_pct(low['identical_matched'])} |"
+                )
+    branches = result["branches"]
+    names = list(branches["milliseconds"])
+    lines += [
+        "",
+        "Branches of the first mixer alone, one image, fp32, median ms; p fitted on log-log "
+        "(t ~ K^p; p ≤ 1 is linear or better).",
+        "",
+        "| keypoints | " + " | ".join(names) + " |",
+        "|---:|" + "---:|" * len(names),
+    ]
+    for size in sizes:
+        cells = " | ".join(f"{branches['milliseconds'][n][size]:.2f}" for n in names)
+        lines.append(f"| {size} | {cells} |")
+    exps = [branches["exponents"][n] for n in names]
+    cells = " | ".join("–" if p is None else f"**{p:.2f}**" for p in exps)
+    lines.append(f"| **p** | {cells} |")
+    link = PLOT_LINK.format(suffix=plot_suffix(device))
+    lines += ["", f"![latency on {device}]({link})", ""]
+    return "\n".join(lines)
+
+
+def write_section(path: Path, device: str, body: str) -> Path:
+    """Put `body` between the device's markers of `path` (replacing what was there), or append
+    it with markers; the file is written atomically."""
+    begin, end = (MARKER.format(device=device, edge=edge) for edge in ("begin", "end"))
+    text = path.read_text() if path.exists() else "# Latency\n"
+    block = f"{begin}\n{body.strip()}\n{end}"
+    if begin in text and end in text:
+        head, rest = text.split(begin, 1)
+        text = head + block + rest.split(end, 1)[1]
+    else:
+        text = text.rstrip("\n") + "\n\n" + block + "\n"
+    return write_text_atomic(path, text)
+
+
+def plot(result: dict, path: Path) -> Path:
+    """Per-pair latency vs keypoints (log-log), and the branches alone with their exponents."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, (left, right) = plt.subplots(1, 2, figsize=(11, 4.2))
+    for preset in PRESETS:
+        for mode, style in zip(MODES, ("-", "--"), strict=True):
+            rows = [
+                r
+                for r in result["rows"]
+                if (r["preset"], r["mode"], r["precision"]) == (preset, mode, "fp32")
+            ]
+            left.plot(
+                [r["size"] for r in rows],
+                [r["median"] for r in rows],
+                style,
+                marker="o",
+                label=f"{preset} ({mode})",
+            )
+    left.set(xscale="log", yscale="log", xlabel="keypoints per image", ylabel="ms per pair")
+    left.set_title(f"Per pair, fp32, {result['device']}")
+    branches = result["branches"]
+    for name, ms in branches["milliseconds"].items():
+        sizes = sorted(ms)
+        p = branches["exponents"][name]
+        label = name if p is None else f"{name} (p = {p:.2f})"
+        right.plot(sizes, [ms[s] for s in sizes], marker="o", label=label)
+    right.set(xscale="log", yscale="log", xlabel="keypoints", ylabel="ms")
+    right.set_title("One branch of the first mixer, one image")
+    for ax in (left, right):
+        ax.grid(True, which="both", alpha=0.3)
+        ax.legend()
+    fig.tight_layout()
+    with atomic_output(path) as tmp:
+        fig.savefig(tmp, format="png", dpi=110)
+    plt.close(fig)
+    return path
+
+
+# ---------------------------------------------------------------------------------------------
+def run_benchmark(conf: dict, output: Path, command: str) -> Path:
+    """Measure every device of `conf`, write each one's section of `output` and its plot."""
+    conf = {**default_conf, **conf}
+    for device in conf["devices"]:
+        if torch.device(device).type == "cuda" and not torch.cuda.is_available():
+            raise ValueError(f"Device {device!r} asked for, but CUDA is not available")
+    if conf["threads"]:
+        torch.set_num_threads(conf["threads"])
+    inputs = build_inputs(conf["sizes"], conf["seed"], conf["image_size"], conf["scene_conf"])
+    for device in conf["devices"]:
+        with torch.inference_mode():
+            result = benchmark_device(device, inputs, conf)
+        plot_path = output.parent / PLOT_LINK.format(suffix=plot_suffix(device))
+        plot(result, plot_path)
+        write_section(output, device, render_report(result, command, machine_info(device)))
+        logger.info("Wrote the %s latency table to %s, the plot to %s", device, output, plot_path)
+    return output
+
+
+def main(argv: list[str] | None = None) -> Path:
+    argv = sys.argv[1:] if argv is None else argv
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--sizes", type=int, nargs="+", default=default_conf["sizes"])
+    parser.add_argument("--repeats", type=int, default=default_conf["repeats"])
+    parser.add_argument("--warmup", type=int, default=default_conf["warmup"])
+    parser.add_argument("--threads", type=int, default=default_conf["threads"])
+    parser.add_argument("--device", nargs="+", default=default_conf["devices"])
+    parser.add_argument(
+        "--precision",
+        nargs="+",
+        default=default_conf["precisions"],
+        choices=["fp32", "bf16", "fp16"],
+    )
+    parser.add_argument(
+        "--budget", type=float, default=default_conf["budget_s"], help="s per size; 0: no cap"
+    )
+    parser.add_argument("--seed", type=int, default=default_conf["seed"])
+    parser.add_argument("--output", type=Path, default=Path("docs/latency.md"))
+    args = parser.parse_args(argv)
+    if args.repeats < 1 or min(args.sizes) < 1:
+        parser.error("--repeats and --sizes must be positive")
+    conf = {
+        "sizes": args.sizes,
+        "repeats": args.repeats,
+        "warmup": args.warmup,
+        "threads": args.threads,
+        "devices": args.device,
+        "precisions": args.precision,
+        "seed": args.seed,
+        "budget_s": args.budget,
+    }
+    command = shlex.join(["python", "-m", "mambaglue_loc.benchmark.latency", *argv])
+    return run_benchmark(conf, args.output, command)
+
+
+if __name__ == "__main__":
+    logging.basicConfig(level=logging.INFO, format="%(asctime)s %(levelname)s %(message)s")
+    main()

@@ -1,0 +1,1 @@
+"""Evaluations of the matchers outside the localization pipeline (`eval.homography`)."""

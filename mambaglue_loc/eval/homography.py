@@ -1,0 +1,523 @@
+"""Matchers on held-out homography pairs: a table like the paper's Table I (HPatches).
+
+`python -m mambaglue_loc.eval.homography --matchers nn-ratio,lightglue,mambaglue`
+
+Pairs are made by the training code (`train.data.homography_pair`) from the VALIDATION photos
+of the training conf only, with a seed that neither the training nor the validation pairs use,
+in two conditions: `day` (photometric changes, no night look) and `night` (image 1 always gets
+the night-like darkening and colour cast). Features are the pipeline's `sift`, cached in HDF5
+under the conf's cache dir and keyed by the pair conf, so a rerun only matches.
+
+Every matcher runs as `match_features` runs it: its preset from `matching.confs`, the class from
+the registry, the pair as hloc's flat dict. Learned presets also run at full depth (no exit
+test, no pruning) unless `--no_full_depth`. Metrics are described in `docs/homography.md`.
+"""
+
+from __future__ import annotations
+
+import argparse
+import copy
+import hashlib
+import json
+import logging
+import math
+import shlex
+import sys
+import time
+from pathlib import Path
+
+import cv2
+import h5py
+import numpy as np
+import pycolmap
+import torch
+from tqdm import tqdm
+
+from .. import io, matching
+from ..extraction import confs as extraction_confs
+from ..matchers import get_matcher
+from ..presets import CONFIG_DIR, merge
+from ..train.data import (
+    PhotoCache,
+    discover_photos,
+    homography_pair,
+    sift_extractor,
+    textured_photos,
+)
+from ..train.trainer import load_conf
+
+logger = logging.getLogger(__name__)
+
+DEFAULT_TRAIN_CONF = CONFIG_DIR / "train" / "sift.yaml"
+CONDITIONS = {"day": (0.0, 0.0), "night": (0.0, 1.0)}  # night probability of image 0, image 1
+SEED_OFFSET = 20_000  # training pairs use conf seed, validation pairs seed + 10_000
+CORRECT_PX = 3.0
+AUC_PX = (1.0, 3.0, 5.0)
+FULL_DEPTH = {"depth_confidence": -1, "width_confidence": -1}
+MARKERS = ("<!-- homography-results:start -->", "<!-- homography-results:end -->")
+FEATURE_KEYS = ("keypoints", "descriptors", "scores", "scales", "oris")
+
+
+# ---------------------------------------------------------------------------------------------
+# Held-out pairs, cached
+# ---------------------------------------------------------------------------------------------
+def pair_conf(
+    train_conf: dict, condition: str, max_keypoints: int, photo_dirs: list[str] | None = None
+) -> dict:
+    """The training conf's homography data conf, for one evaluation condition."""
+    if condition not in CONDITIONS:
+        raise ValueError(f"Unknown condition {condition!r}; known: {sorted(CONDITIONS)}")
+    conf = {
+        k: copy.deepcopy(v)
+        for k, v in train_conf["data"]["homography"].items()
+        if not k.endswith("_pairs")
+    }
+    conf["max_keypoints"] = max_keypoints
+    conf["night_probabilities"] = list(CONDITIONS[condition])
+    if photo_dirs is not None:
+        conf["photo_dirs"] = [str(d) for d in photo_dirs]
+    return conf
+
+
+def cache_path(cache_dir: Path, conf: dict, seed: int, condition: str) -> Path:
+    """Named by everything the pairs depend on (pair conf, seed, extractor conf)."""
+    extractor = extraction_confs["sift"]["model"]
+    identity = repr((sorted(conf.items()), seed, sorted(extractor.items())))
+    digest = hashlib.md5(identity.encode()).hexdigest()[:8]
+    return Path(cache_dir) / f"homography-eval-{condition}-{digest}.h5"
+
+
+def build_pairs(path: Path, conf: dict, seed: int, num_pairs: int) -> dict:
+    """Generate pairs 0..num_pairs-1 into `path`, skipping those already there (one group per
+    pair, flushed, marked complete last). Returns the photo counts stored with the file."""
+    path.parent.mkdir(parents=True, exist_ok=True)
+    with io.open_h5(path, "a") as f:
+        done = {int(k) for k in f if f[k].attrs.get("complete", False)}
+        todo = [i for i in range(num_pairs) if i not in done]
+        if todo:
+            extractor = sift_extractor()
+            photos = PhotoCache(
+                discover_photos(conf["photo_dirs"], "val", conf["val_percent"]), conf["max_side"]
+            )
+            photos.usable = textured_photos(photos, extractor, conf["min_photo_keypoints"])
+            if not photos.usable:
+                raise ValueError(
+                    f"None of the {len(photos.paths)} validation photos under "
+                    f"{conf['photo_dirs']} has {conf['min_photo_keypoints']} SIFT keypoints"
+                )
+            f.attrs["val_photos"] = len(photos.paths)
+            f.attrs["textured_photos"] = len(photos.usable)
+            logger.info("Generating %d held-out pairs into %s", len(todo), path)
+            for i in tqdm(todo, desc=f"eval pairs {path.stem}"):
+                feats, _, _, extra = homography_pair(photos, i, seed, conf, extractor)
+                _write_pair(f, i, feats, extra)
+        return {key: int(f.attrs[key]) for key in ("val_photos", "textured_photos")}
+
+
+def _write_pair(f: h5py.File, index: int, feats: list[dict], extra: dict) -> None:
+    key = str(index)
+    if key in f:  # an incomplete group of a killed run
+        del f[key]
+    group = f.create_group(key)
+    for j, feat in enumerate(feats):
+        for name in FEATURE_KEYS:
+            if name == "descriptors":  # D x N float16, as extraction stores them
+                value = np.ascontiguousarray(feat[name].T).astype(np.float16)
+            else:
+                value = feat[name].astype(np.float32)
+            group.create_dataset(f"{name}{j}", data=value)
+    group.create_dataset("H_1from0", data=extra["H_1from0"])
+    group.create_dataset("image_size", data=np.asarray(extra["image_size"], np.int64))
+    group.attrs["complete"] = True
+    f.flush()
+
+
+def load_pairs(path: Path, num_pairs: int) -> list[tuple[dict, dict, np.ndarray]]:
+    """(features0, features1, H_1from0) of pairs 0..num_pairs-1, features in the file layout
+    that `match_features` reads (float32, descriptors D x N, image_size (w, h))."""
+    pairs = []
+    with io.open_h5(path) as f:
+        for i in range(num_pairs):
+            group = f[str(i)]
+            size = group["image_size"][()]
+            feats = []
+            for j in (0, 1):
+                feat = {k: group[f"{k}{j}"][()].astype(np.float32) for k in FEATURE_KEYS}
+                feat["image_size"] = size
+                feats.append(feat)
+            pairs.append((feats[0], feats[1], group["H_1from0"][()]))
+    return pairs
+
+
+# ---------------------------------------------------------------------------------------------
+# Metrics
+# ---------------------------------------------------------------------------------------------
+def error_auc(errors: np.ndarray | list[float], thresholds: tuple[float, ...]) -> list[float]:
+    """Area under the recall-vs-error curve up to each threshold, normalised to [0, 1]
+    (glue-factory / LightGlue); failures are infinite errors."""
+    errors = np.sort(np.asarray(errors, np.float64))
+    recall = np.arange(1, len(errors) + 1) / max(len(errors), 1)
+    errors, recall = np.r_[0.0, errors], np.r_[0.0, recall]
+    aucs = []
+    for t in thresholds:
+        last = int(np.searchsorted(errors, t))
+        r = np.r_[recall[:last], recall[last - 1]]
+        e = np.r_[errors[:last], t]
+        aucs.append(float(np.trapezoid(r, x=e) / t))
+    return aucs
+
+
+def warp(points: np.ndarray, H: np.ndarray) -> np.ndarray:
+    p = np.c_[points, np.ones(len(points))] @ H.T
+    return p[:, :2] / p[:, 2:]
+
+
+def reprojection_error(p0: np.ndarray, p1: np.ndarray, H_1from0: np.ndarray) -> np.ndarray:
+    """Symmetric error of matched points: the mean of |H p0 - p1| and |H^-1 p1 - p0|."""
+    p0, p1 = p0.astype(np.float64), p1.astype(np.float64)
+    forward = np.linalg.norm(warp(p0, H_1from0) - p1, axis=1)
+    backward = np.linalg.norm(warp(p1, np.linalg.inv(H_1from0)) - p0, axis=1)
+    return (forward + backward) / 2
+
+
+def corner_error(H: np.ndarray | None, H_gt: np.ndarray, size) -> float:
+    """Mean distance of the four image corners mapped by `H` and by `H_gt` (inf: no H)."""
+    if H is None or not np.all(np.isfinite(H)):
+        return math.inf
+    w, h = (float(v) for v in size)
+    corners = np.array([[0, 0], [w, 0], [w, h], [0, h]], np.float64)
+    return float(np.linalg.norm(warp(corners, H) - warp(corners, H_gt), axis=1).mean())
+
+
+def estimate_homography(
+    p0: np.ndarray, p1: np.ndarray, method: str, threshold: float
+) -> np.ndarray | None:
+    """`pycolmap` (LO-RANSAC), `opencv` (USAC_MAGSAC) or `dlt` (least squares on all
+    matches, no outlier rejection); seeded, so reruns agree."""
+    if len(p0) < 4:
+        return None
+    p0, p1 = p0.astype(np.float64), p1.astype(np.float64)
+    if method == "pycolmap":
+        options = pycolmap.RANSACOptions()
+        options.max_error, options.random_seed = threshold, 0
+        result = pycolmap.estimate_homography_matrix(p0, p1, options)
+        return None if result is None else result["H"]
+    cv2.setRNGSeed(0)
+    if method == "opencv":
+        H, _ = cv2.findHomography(
+            p0, p1, cv2.USAC_MAGSAC, threshold, maxIters=10_000, confidence=0.9999
+        )
+    elif method == "dlt":
+        H, _ = cv2.findHomography(p0, p1, 0)
+    else:
+        raise ValueError(f"Unknown homography estimator {method!r} (pycolmap | opencv | dlt)")
+    return H
+
+
+def pair_metrics(
+    feats0: dict, feats1: dict, matches0: np.ndarray, H_gt: np.ndarray, robust: str, th: float
+) -> dict:
+    """Precision at 3 px, correct and total matches, corner errors of a robust and a DLT fit."""
+    valid = matches0 > -1
+    p0, p1 = feats0["keypoints"][valid], feats1["keypoints"][matches0[valid]]
+    correct = int((reprojection_error(p0, p1, H_gt) < CORRECT_PX).sum()) if len(p0) else 0
+    size = feats0["image_size"]
+    return {
+        "precision": correct / len(p0) if len(p0) else 0.0,
+        "correct": correct,
+        "matches": len(p0),
+        "robust_error": corner_error(estimate_homography(p0, p1, robust, th), H_gt, size),
+        "dlt_error": corner_error(estimate_homography(p0, p1, "dlt", th), H_gt, size),
+    }
+
+
+def summarize(records: list[dict]) -> dict:
+    """Means over pairs (precision and counts in %/per pair) and the AUCs in %."""
+    out = {
+        "precision": 100 * float(np.mean([r["precision"] for r in records])),
+        "correct": float(np.mean([r["correct"] for r in records])),
+        "matches": float(np.mean([r["matches"] for r in records])),
+        "ms_per_pair": 1000 * float(np.mean([r["seconds"] for r in records])),
+    }
+    for est in ("robust", "dlt"):
+        aucs = error_auc([r[f"{est}_error"] for r in records], AUC_PX)
+        for t, a in zip(AUC_PX, aucs, strict=True):
+            out[f"{est}_auc@{t:g}px"] = 100 * a
+    stops = [r["stop"] for r in records if r.get("stop") is not None]
+    out["layers"] = float(np.mean(stops)) if stops else None
+    return out
+
+
+# ---------------------------------------------------------------------------------------------
+# Matchers, as the pipeline builds and calls them
+# ---------------------------------------------------------------------------------------------
+def matcher_variants(
+    names: list[str], random_weights: bool = False, full_depth: bool = True
+) -> list[tuple[str, dict]]:
+    """(row label, matching conf) for each preset; learned presets also at full depth."""
+    variants = []
+    for name in names:
+        if name not in matching.confs:
+            raise ValueError(f"Unknown matcher preset {name!r}; known: {sorted(matching.confs)}")
+        conf = copy.deepcopy(matching.confs[name])
+        if conf["model"]["name"] != "learned":
+            variants.append((name, conf))
+            continue
+        if random_weights:
+            conf["model"]["allow_random_weights"] = True
+        variants.append((name, conf))
+        if full_depth:
+            variants.append((f"{name} (full depth)", merge(conf, {"model": {"model": FULL_DEPTH}})))
+    return variants
+
+
+class TimedMatcher:
+    """Wraps a matcher: times each call and keeps the layers it ran (`stop`, learned only)."""
+
+    def __init__(self, matcher):
+        self.matcher = matcher
+        self.required_inputs = getattr(matcher, "required_inputs", [])
+        self.seconds, self.stop = 0.0, None
+
+    def __call__(self, data: dict) -> dict:
+        cuda = next(iter(data.values())).is_cuda
+        if cuda:
+            torch.cuda.synchronize()
+        start = time.perf_counter()
+        pred = self.matcher(data)
+        if cuda:
+            torch.cuda.synchronize()
+        self.seconds = time.perf_counter() - start
+        self.stop = int(pred["stop"]) if "stop" in pred else None
+        return pred
+
+
+def evaluate_matcher(
+    conf: dict, pairs: list, robust: str, ransac_th: float, desc: str = "match"
+) -> tuple[dict, int | None]:
+    """Per-condition summary of one matcher conf, and the layers the model has (learned)."""
+    model_conf = dict(conf["model"])
+    matcher = get_matcher(model_conf.pop("name"))(model_conf)
+    device = "cuda" if torch.cuda.is_available() else "cpu"
+    if hasattr(matcher, "to"):
+        matcher = matcher.to(device).eval()
+    dim = getattr(matcher, "descriptor_dim", None)
+    n_layers = getattr(getattr(matcher, "net", None), "conf", {}).get("n_layers")
+    timed = TimedMatcher(matcher)
+    records = []
+    for i, (feats0, feats1, H_gt) in enumerate(tqdm(pairs, desc=desc, unit="pair")):
+        names = (f"pair{i}/0", f"pair{i}/1")
+        if i == 0:  # warm-up, not timed: first calls allocate and pick kernels
+            matching._match_pair(timed, feats0, feats1, *names, dim, device)
+        timed.seconds, timed.stop = 0.0, None
+        matches0, _ = matching._match_pair(timed, feats0, feats1, *names, dim, device)
+        record = pair_metrics(feats0, feats1, matches0, H_gt, robust, ransac_th)
+        records.append({**record, "seconds": timed.seconds, "stop": timed.stop})
+    return summarize(records), n_layers
+
+
+# ---------------------------------------------------------------------------------------------
+# Output
+# ---------------------------------------------------------------------------------------------
+def _fmt(value, digits: int = 1) -> str:
+    return "–" if value is None else f"{value:.{digits}f}"
+
+
+def markdown_tables(report: dict) -> str:
+    """One table per condition, columns as the paper's Table I plus counts, layers, time."""
+    robust = {"pycolmap": "LO-RANSAC", "opencv": "MAGSAC"}[report["estimator"]]
+    auc = " | ".join(f"@{t:g}px" for t in AUC_PX)
+    lines = [
+        f"Command: `{report['command']}`",
+        "",
+        f"{report['num_pairs']} pairs per condition from {report['photos']['textured_photos']} "
+        f"textured validation photos (of {report['photos']['val_photos']} in the val split), "
+        f"{report['image_size'][0]}x{report['image_size'][1]} px, at most "
+        f"{report['max_keypoints']} SIFT keypoints, seed {report['seed']}, "
+        f"{robust} threshold {report['ransac_th']:g} px, device {report['device']}.",
+    ]
+    if report["random_weights"]:
+        lines += ["", "**Learned matchers ran with RANDOM weights (a test run): not a result.**"]
+    for condition, rows in report["results"].items():
+        lines += [
+            "",
+            f"**{condition}**",
+            "",
+            f"| matcher | PR@3px | correct | matches | {robust} AUC {auc} | DLT AUC {auc} "
+            "| layers | ms/pair |",
+            "|---|" + "---:|" * (5 + 2 * len(AUC_PX)),
+        ]
+        for label, m in rows.items():
+            layers = "–" if m["layers"] is None else f"{m['layers']:.2f} / {m['n_layers']}"
+            aucs = [_fmt(m[f"{e}_auc@{t:g}px"]) for e in ("robust", "dlt") for t in AUC_PX]
+            cells = [_fmt(m["precision"]), _fmt(m["correct"]), _fmt(m["matches"]), *aucs]
+            lines.append(
+                f"| {label} | " + " | ".join(cells) + f" | {layers} | {_fmt(m['ms_per_pair'])} |"
+            )
+    return "\n".join(lines) + "\n"
+
+
+def write_section(path: Path, section: str, title: str = "# Homography evaluation") -> Path:
+    """Put `section` between the result markers of `path`, keeping everything outside them;
+    appended (file created) when the markers are absent."""
+    path = Path(path)
+    text = path.read_text() if path.exists() else f"{title}\n"
+    block = f"{MARKERS[0]}\n{section.rstrip()}\n{MARKERS[1]}"
+    start, end = text.find(MARKERS[0]), text.find(MARKERS[1])
+    if start >= 0 and end > start:
+        text = text[:start] + block + text[end + len(MARKERS[1]) :]
+    else:
+        text = text.rstrip("\n") + "\n\n" + block + "\n"
+    return io.write_text_atomic(path, text)
+
+
+def _json_ready(value):
+    if isinstance(value, dict):
+        return {k: _json_ready(v) for k, v in value.items()}
+    if isinstance(value, float) and not math.isfinite(value):
+        return None
+    return value
+
+
+# ---------------------------------------------------------------------------------------------
+# Entry point
+# ---------------------------------------------------------------------------------------------
+def evaluate(
+    matchers: list[str],
+    output: Path,
+    *,
+    num_pairs: int = 200,
+    max_keypoints: int = 1024,
+    train_conf: Path = DEFAULT_TRAIN_CONF,
+    photo_dirs: list[str] | None = None,
+    cache_dir: Path | None = None,
+    seed: int | None = None,
+    estimator: str = "pycolmap",
+    ransac_th: float = 2.0,
+    random_weights: bool = False,
+    full_depth: bool = True,
+    command: str = "",
+) -> Path:
+    """Evaluate `matchers` (preset names) on both conditions; writes the tables into `output`
+    (markdown, between markers) and every number into `output` with suffix .json."""
+    if estimator not in ("pycolmap", "opencv"):
+        raise ValueError(f"Unknown robust estimator {estimator!r} (pycolmap | opencv)")
+    if num_pairs < 1:
+        raise ValueError(f"num_pairs must be positive, got {num_pairs}")
+    conf = load_conf(train_conf)
+    seed = conf["seed"] + SEED_OFFSET if seed is None else seed
+    cache_dir = Path(conf["cache_dir"] if cache_dir is None else cache_dir)
+    variants = matcher_variants(matchers, random_weights, full_depth)
+    results, photos = {}, {}
+    for condition in CONDITIONS:
+        data_conf = pair_conf(conf, condition, max_keypoints, photo_dirs)
+        path = cache_path(cache_dir, data_conf, seed, condition)
+        photos = build_pairs(path, data_conf, seed, num_pairs)
+        pairs = load_pairs(path, num_pairs)
+        results[condition] = {}
+        for label, matcher_conf in variants:
+            summary, n_layers = evaluate_matcher(
+                matcher_conf, pairs, estimator, ransac_th, desc=f"{label} {condition}"
+            )
+            results[condition][label] = {**summary, "n_layers": n_layers}
+            logger.info("%s %s: %s", condition, label, json.dumps(_json_ready(summary)))
+    report = {
+        "command": command,
+        "num_pairs": num_pairs,
+        "max_keypoints": max_keypoints,
+        "image_size": list(conf["data"]["homography"]["image_size"]),
+        "photos": photos,
+        "photo_dirs": [str(d) for d in (photo_dirs or conf["data"]["homography"]["photo_dirs"])],
+        "train_conf": str(train_conf),
+        "seed": seed,
+        "estimator": estimator,
+        "ransac_th": ransac_th,
+        "correct_threshold_px": CORRECT_PX,
+        "random_weights": random_weights,
+        "device": "cuda" if torch.cuda.is_available() else "cpu",
+        "matchers": {label: c for label, c in variants},
+        "results": results,
+    }
+    tables = markdown_tables(report)
+    logger.info("Homography evaluation:\n%s", tables)
+    output = Path(output)
+    io.write_text_atomic(
+        output.with_suffix(".json"), json.dumps(_json_ready(report), indent=2) + "\n"
+    )
+    return write_section(output, tables)
+
+
+def main(argv: list[str] | None = None) -> Path:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument(
+        "--matchers",
+        default="nn-ratio,lightglue,mambaglue",
+        help="comma-separated matcher presets (configs/matchers/)",
+    )
+    parser.add_argument("--num_pairs", type=int, default=200, help="pairs per condition")
+    parser.add_argument("--max_keypoints", type=int, default=1024)
+    parser.add_argument("--output", type=Path, default=Path("docs/homography.md"))
+    parser.add_argument(
+        "--train_conf",
+        type=Path,
+        default=DEFAULT_TRAIN_CONF,
+        help="training conf whose validation photos and pair conf are used",
+    )
+    parser.add_argument(
+        "--photo_dirs",
+        default=None,
+        help="comma-separated photo folders (default: the training conf's); "
+        "only their validation split is used",
+    )
+    parser.add_argument(
+        "--cache_dir",
+        type=Path,
+        default=None,
+        help="where the pairs are cached (default: the training conf's)",
+    )
+    parser.add_argument(
+        "--seed", type=int, default=None, help=f"pair seed (default: training seed + {SEED_OFFSET})"
+    )
+    parser.add_argument(
+        "--estimator",
+        choices=("pycolmap", "opencv"),
+        default="pycolmap",
+        help="robust estimator: pycolmap LO-RANSAC or OpenCV USAC_MAGSAC",
+    )
+    parser.add_argument("--ransac_th", type=float, default=2.0, help="inlier threshold, px")
+    parser.add_argument(
+        "--random_weights",
+        action="store_true",
+        help="learned presets with random weights (tests only)",
+    )
+    parser.add_argument(
+        "--full_depth",
+        action=argparse.BooleanOptionalAction,
+        default=True,
+        help="also run learned presets without exit test and pruning",
+    )
+    parser.add_argument("--threads", type=int, default=None, help="torch CPU threads")
+    args = parser.parse_args(argv)
+    logging.basicConfig(level=logging.INFO, format="%(asctime)s %(levelname)s %(message)s")
+    if args.threads:
+        torch.set_num_threads(args.threads)
+    raw = sys.argv[1:] if argv is None else argv
+    return evaluate(
+        [m.strip() for m in args.matchers.split(",") if m.strip()],
+        args.output,
+        num_pairs=args.num_pairs,
+        max_keypoints=args.max_keypoints,
+        train_conf=args.train_conf,
+        photo_dirs=args.photo_dirs.split(",") if args.photo_dirs else None,
+        cache_dir=args.cache_dir,
+        seed=args.seed,
+        estimator=args.estimator,
+        ransac_th=args.ransac_th,
+        random_weights=args.random_weights,
+        full_depth=args.full_depth,
+        command=shlex.join(["python", "-m", "mambaglue_loc.eval.homography", *raw]),
+    )
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,147 @@
+"""The homography evaluation: metrics against hand-computed values, the markdown section, and
+the command end to end on photos drawn here (no wallpaper packages needed)."""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import math
+
+import cv2
+import h5py
+import numpy as np
+import pytest
+
+from mambaglue_loc.eval import homography as ev
+from mambaglue_loc.train.trainer import load_conf
+
+
+def test_error_auc_hand_computed():
+    # errors 0.5, 1.5, failure: recall 1/3 from 0.5 px, 2/3 from 1.5 px
+    aucs = ev.error_auc([1.5, math.inf, 0.5], (1.0, 3.0, 5.0))
+    assert aucs == pytest.approx([3 / 12, 19 / 36, 7 / 12])
+    assert ev.error_auc([0.0, 0.0], (1.0,)) == pytest.approx([1.0])
+    assert ev.error_auc([math.inf], (5.0,)) == pytest.approx([0.0])
+
+
+def test_corner_and_reprojection_errors():
+    shift = np.array([[1.0, 0, 3], [0, 1, 4], [0, 0, 1]])
+    assert ev.corner_error(np.eye(3), shift, (640, 480)) == pytest.approx(5.0)
+    assert ev.corner_error(None, shift, (640, 480)) == math.inf
+    p0 = np.array([[10.0, 10.0], [100.0, 50.0]])
+    assert ev.reprojection_error(p0, p0 + [3, 4], shift) == pytest.approx([0.0, 0.0])
+    assert ev.reprojection_error(p0, p0, shift) == pytest.approx([5.0, 5.0])
+
+
+def test_pair_metrics_with_planted_wrong_matches():
+    rng = np.random.default_rng(0)
+    H = np.array([[0.9, 0.1, 20.0], [-0.05, 1.1, 10.0], [1e-4, 5e-5, 1.0]])
+    grid = np.stack(np.meshgrid(40 + 80 * np.arange(8), 40 + 90 * np.arange(5)), -1)
+    k0 = grid.reshape(-1, 2).astype(np.float64)  # 40 points, >= 80 px apart
+    k1 = ev.warp(k0, H) + rng.normal(0, 0.3, (40, 2))
+    matches0 = np.arange(40)
+    matches0[30:] = -1  # 10 unmatched
+    wrong = [0, 5, 10, 15, 20]
+    matches0[wrong] = [1, 6, 11, 16, 21]  # planted: the neighbour's target, tens of px off
+    f0 = {"keypoints": k0.astype(np.float32), "image_size": np.array([640, 480])}
+    f1 = {"keypoints": k1.astype(np.float32), "image_size": np.array([640, 480])}
+    m = ev.pair_metrics(f0, f1, matches0, H, "pycolmap", 2.0)
+    assert (m["matches"], m["correct"]) == (30, 25)
+    assert m["precision"] == pytest.approx(25 / 30)
+    assert m["robust_error"] < 1.0 < m["dlt_error"]  # DLT has no outlier rejection
+    none = ev.pair_metrics(f0, f1, np.full(40, -1), H, "opencv", 2.0)
+    assert (none["matches"], none["precision"], none["robust_error"]) == (0, 0.0, math.inf)
+
+
+def test_write_section_replaces_only_the_marked_part(tmp_path):
+    path = tmp_path / "homography.md"
+    ev.write_section(path, "first table")
+    assert path.read_text().startswith("# Homography evaluation")
+    text = path.read_text().replace("# Homography evaluation", "# Title\n\nProse before.")
+    path.write_text(text + "\nProse after.\n")
+    ev.write_section(path, "second table\n")
+    text = path.read_text()
+    assert "first table" not in text and text.count("second table") == 1
+    assert text.startswith("# Title\n\nProse before.") and text.endswith("Prose after.\n")
+    assert text.count(ev.MARKERS[0]) == 1 and text.count(ev.MARKERS[1]) == 1
+
+
+def test_conditions_and_variants():
+    conf = load_conf(ev.DEFAULT_TRAIN_CONF)
+    night = ev.pair_conf(conf, "night", 256)
+    assert night["night_probabilities"] == [0.0, 1.0] and night["max_keypoints"] == 256
+    assert ev.pair_conf(conf, "day", 256)["night_probabilities"] == [0.0, 0.0]
+    assert "val_pairs" not in night
+    with pytest.raises(ValueError, match="dusk"):
+        ev.pair_conf(conf, "dusk", 256)
+    variants = dict(ev.matcher_variants(["nn-ratio", "mambaglue"], random_weights=True))
+    assert list(variants) == ["nn-ratio", "mambaglue", "mambaglue (full depth)"]
+    full = variants["mambaglue (full depth)"]["model"]
+    assert full["allow_random_weights"] and full["model"]["depth_confidence"] == -1
+    assert variants["mambaglue"]["model"]["model"]["depth_confidence"] > 0
+    with pytest.raises(ValueError, match="nope"):
+        ev.matcher_variants(["nope"])
+
+
+def _write_photos(folder, count: int = 3) -> None:
+    """Textured photos whose names fall in the validation split (hash bucket < val_percent)."""
+    folder.mkdir()
+    names = (f"photo_{k:03d}.png" for k in range(1000))
+    val = [n for n in names if int(hashlib.md5(n.encode()).hexdigest(), 16) % 100 < 20]
+    for seed, name in enumerate(val[:count]):
+        rng = np.random.default_rng(seed)
+        h, w = 600, 800
+        cells = rng.integers(0, 256, (h // 40, w // 40, 3), dtype=np.uint8)
+        image = cv2.resize(cells, (w, h), interpolation=cv2.INTER_CUBIC)
+        for _ in range(400):
+            colour = tuple(int(v) for v in rng.integers(0, 256, 3))
+            x, y = int(rng.integers(0, w)), int(rng.integers(0, h))
+            if rng.random() < 0.5:
+                cv2.circle(image, (x, y), int(rng.integers(3, 20)), colour, -1)
+            else:
+                size = rng.integers(4, 40, 2)
+                cv2.rectangle(image, (x, y), (x + int(size[0]), y + int(size[1])), colour, -1)
+        cv2.imwrite(str(folder / name), image)
+    (folder / "photo_not_val.png").write_bytes(b"")  # train split: never read (would fail)
+
+
+def test_command_end_to_end(tmp_path, monkeypatch):
+    photos = tmp_path / "photos"
+    _write_photos(photos)
+    output = tmp_path / "docs" / "homography.md"
+    argv = [
+        "--matchers", "nn-ratio,mambaglue",
+        "--num_pairs", "2",
+        "--max_keypoints", "128",
+        "--photo_dirs", str(photos),
+        "--cache_dir", str(tmp_path / "cache"),
+        "--output", str(output),
+        "--random_weights",
+    ]  # fmt: skip
+    assert ev.main(argv) == output
+    text = output.read_text()
+    assert "RANDOM weights" in text and "| mambaglue (full depth) |" in text
+    assert "**day**" in text and "**night**" in text and "| nn-ratio |" in text
+    report = json.loads(output.with_suffix(".json").read_text())
+    assert report["num_pairs"] == 2 and report["photos"]["val_photos"] == 3
+    assert report["command"].startswith("python -m mambaglue_loc.eval.homography --matchers")
+    for condition in ("day", "night"):
+        rows = report["results"][condition]
+        assert set(rows) == {"nn-ratio", "mambaglue", "mambaglue (full depth)"}
+        assert rows["nn-ratio"]["layers"] is None and rows["nn-ratio"]["matches"] > 0
+        assert 1 <= rows["mambaglue (full depth)"]["layers"] <= rows["mambaglue"]["n_layers"]
+        assert 0 <= rows["nn-ratio"]["precision"] <= 100
+    caches = sorted((tmp_path / "cache").glob("homography-eval-*.h5"))
+    assert [p.name.split("-")[2] for p in caches] == ["day", "night"]
+    with h5py.File(caches[0], "r") as f:  # plain h5py reads the cache
+        assert sorted(f) == ["0", "1"] and f["0"].attrs["complete"]
+        assert f["0"]["descriptors0"].shape[0] == 128
+        assert f["0"]["keypoints1"].shape[1] == 2 and f["0"]["H_1from0"].shape == (3, 3)
+
+    def no_photos(*args):
+        raise AssertionError("the rerun must read the cached pairs")
+
+    monkeypatch.setattr(ev, "textured_photos", no_photos)
+    ev.main(["--matchers", "nn-ratio", *argv[2:-1]])  # no learned matcher: no weights needed
+    text = output.read_text()
+    assert text.count(ev.MARKERS[0]) == 1 and "| mambaglue" not in text

@@ -1,0 +1,115 @@
+"""Training: ground truth labels, a tiny run that lowers the loss, checkpoints and resume."""
+
+from pathlib import Path
+
+import cv2
+import numpy as np
+import pytest
+import torch
+
+from mambaglue_loc.models import MambaGlue
+from mambaglue_loc.presets import CONFIG_DIR
+from mambaglue_loc.train.data import CachedPairs, cache_paths, discover_photos
+from mambaglue_loc.train.ground_truth import IGNORE, UNMATCHABLE, matches_from_homography
+from mambaglue_loc.train.trainer import load_conf, train
+
+
+def write_photos(folder: Path, count: int = 6) -> Path:
+    """Textured pictures SIFT can hold on to: random rectangles, circles and text."""
+    folder.mkdir(parents=True, exist_ok=True)
+    for i in range(count):
+        rng = np.random.default_rng(i)
+        image = np.full((600, 800, 3), 128, np.uint8)
+        for _ in range(120):
+            x, y = rng.integers(0, 800), rng.integers(0, 600)
+            colour = tuple(int(c) for c in rng.integers(0, 255, 3))
+            if rng.random() < 0.5:
+                w, h = rng.integers(10, 80, 2)
+                cv2.rectangle(image, (int(x), int(y)), (int(x + w), int(y + h)), colour, -1)
+            else:
+                cv2.circle(image, (int(x), int(y)), int(rng.integers(5, 40)), colour, -1)
+        cv2.putText(image, f"PHOTO {i}", (50, 300), cv2.FONT_HERSHEY_SIMPLEX, 3, (0, 0, 0), 5)
+        cv2.imwrite(str(folder / f"photo_{i:02d}.jpg"), image)
+    return folder
+
+
+def tiny_conf(tmp_path: Path, steps: int = 12) -> dict:
+    photos = write_photos(tmp_path / "photos")
+    overrides = [
+        f"cache_dir={tmp_path / 'cache'}",
+        "cache_shards=1",
+        f"data.homography.photo_dirs=[{photos}]",
+        "data.homography.val_percent=34",
+        "data.homography.min_photo_keypoints=50",
+        "data.homography.max_keypoints=64",
+        "data.homography.min_matches=4",
+        "data.homography.train_pairs=4",
+        "data.homography.val_pairs=2",
+        "model.descriptor_dim=32",
+        "model.num_heads=2",
+        "model.n_layers=2",
+        f"stages.0.steps={steps}",
+        "stages.0.warmup=0",
+        "stages.0.lr=0.003",
+        "stages.1.data=homography",
+        "stages.1.steps=2",
+        "stages.2.steps=3",
+        "validate_every=100",
+        "checkpoint_every=4",
+        "log_every=1",
+        "precision=fp32",
+    ]
+    return load_conf(CONFIG_DIR / "train" / "mambaglue_sift.yaml", overrides)
+
+
+def test_homography_ground_truth_labels():
+    H = np.array([[1, 0, 10], [0, 1, 5], [0, 0, 1]], float)
+    kpts0 = np.array([[100, 100], [200, 200], [630, 100], [300, 300]], float)
+    kpts1 = np.array([[110, 105], [211.5, 205], [500, 400]], float)  # 1.5 px off for point 1
+    gt0, gt1 = matches_from_homography(kpts0, kpts1, H, (640, 480), (640, 480), 1.0, 5.0)
+    assert gt0.tolist() == [0, IGNORE, UNMATCHABLE, UNMATCHABLE]
+    assert gt1.tolist() == [0, IGNORE, UNMATCHABLE]  # point 2 of image 0 leaves the image
+
+
+def test_photo_split_shares_no_photo(tmp_path: Path):
+    folder = write_photos(tmp_path / "photos", count=12)
+    train_set = discover_photos([folder], "train", 34)
+    val_set = discover_photos([folder], "val", 34)
+    assert train_set and val_set and not set(train_set) & set(val_set)
+    assert len(train_set) + len(val_set) == 12
+    with pytest.raises(FileNotFoundError, match="No photos"):
+        discover_photos([tmp_path / "empty"], "train", 34)
+
+
+def test_tiny_training_lowers_the_loss_and_resumes(tmp_path: Path):
+    torch.set_num_threads(1)
+    conf = tiny_conf(tmp_path, steps=12)
+    output = tmp_path / "run"
+    weights = train(conf, output)
+    rows = (output / "metrics.csv").read_text().splitlines()[1:]
+    losses = [float(r.split(",")[4]) for r in rows
+              if ",matching,train,loss," in r]  # fmt: skip
+    # 4 training pairs in one batch: the same batch every step, the loss must drop
+    assert len(losses) == 12 and np.mean(losses[-3:]) < 0.95 * np.mean(losses[:3])
+    loaded = MambaGlue(input_dim=128, descriptor_dim=32, num_heads=2, n_layers=2,
+                       weights=str(weights))  # fmt: skip
+    pair = CachedPairs(cache_paths(conf, "homography", "val"), 64)[0]
+    batch = {k: {n: t[None] for n, t in v.items()} for k, v in pair.items() if k.startswith("im")}
+    with torch.inference_mode():
+        assert loaded.eval()(batch)["matches0"].shape == (1, 64)
+    checkpoint = torch.load(output / "checkpoint.pth", weights_only=False)
+    assert checkpoint["step"] == 12 + 2 + 3
+
+    # Resume: a run interrupted at step 5 and resumed ends where an uninterrupted one does.
+    one_stage = conf | {"stages": conf["stages"][:1]}
+    uninterrupted, resumed = tmp_path / "uninterrupted", tmp_path / "resumed"
+    train(one_stage, uninterrupted)
+    assert train(one_stage, resumed, stop_after=5) is None
+    assert torch.load(resumed / "checkpoint.pth", weights_only=False)["step"] == 5
+    train(one_stage, resumed, resume=True)
+    rows = (resumed / "metrics.csv").read_text().splitlines()[1:]
+    steps = [int(r.split(",")[0]) for r in rows if ",train,loss," in r]
+    assert steps == list(range(1, 13))  # no step repeated or skipped
+    a = torch.load(uninterrupted / "checkpoint.pth", weights_only=False)["model"]
+    b = torch.load(resumed / "checkpoint.pth", weights_only=False)["model"]
+    assert all(torch.allclose(a[k], b[k], atol=1e-5) for k in a)  # same as uninterrupted
