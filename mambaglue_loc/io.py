@@ -46,22 +46,27 @@ def names_to_pair_old(name0: str, name1: str) -> str:
 
 def parse_pairs(path: str | Path) -> list[tuple[str, str]]:
     """Read a pairs file: one `name0 name1` a line; blank lines and `#` comments are skipped."""
+    pairs = []
+    for lineno, line in data_lines(path, "Pairs file"):
+        parts = line.split()
+        if len(parts) != 2:
+            raise ValueError(
+                f"{path}:{lineno}: malformed pairs line {line!r}, expected 'name0 name1'"
+            )
+        pairs.append((parts[0], parts[1]))
+    return pairs
+
+
+def data_lines(path: str | Path, what: str) -> Iterable[tuple[int, str]]:
+    """(line number, stripped line) of a text list, skipping blank lines and `#` comments."""
     path = Path(path)
     if not path.exists():
-        raise FileNotFoundError(f"Pairs file not found: {path}")
-    pairs = []
+        raise FileNotFoundError(f"{what} not found: {path}")
     with open(path) as f:
         for lineno, line in enumerate(f, 1):
             line = line.strip()
-            if not line or line.startswith("#"):
-                continue
-            parts = line.split()
-            if len(parts) != 2:
-                raise ValueError(
-                    f"{path}:{lineno}: malformed pairs line {line!r}, expected 'name0 name1'"
-                )
-            pairs.append((parts[0], parts[1]))
-    return pairs
+            if line and not line.startswith("#"):
+                yield lineno, line
 
 
 def write_pairs(path: str | Path, pairs: Iterable[tuple[str, str]]) -> Path:
@@ -86,23 +91,16 @@ def parse_queries_with_intrinsics(path: str | Path) -> list[tuple[str, object]]:
     """Read `name MODEL W H params...` lines into `(name, pycolmap.Camera)` tuples."""
     import pycolmap
 
-    path = Path(path)
-    if not path.exists():
-        raise FileNotFoundError(f"Query list not found: {path}")
     queries = []
-    with open(path) as f:
-        for lineno, line in enumerate(f, 1):
-            line = line.strip()
-            if not line or line.startswith("#"):
-                continue
-            parts = line.split()
-            try:
-                name, model, width, height = parts[0], parts[1], int(parts[2]), int(parts[3])
-                params = np.array(parts[4:], dtype=float)
-                camera = pycolmap.Camera(model=model, width=width, height=height, params=params)
-            except Exception as e:
-                raise ValueError(f"{path}:{lineno}: malformed query line {line!r}: {e}") from e
-            queries.append((name, camera))
+    for lineno, line in data_lines(path, "Query list"):
+        parts = line.split()
+        try:
+            name, model, width, height = parts[0], parts[1], int(parts[2]), int(parts[3])
+            params = np.array(parts[4:], dtype=float)
+            camera = pycolmap.Camera(model=model, width=width, height=height, params=params)
+        except Exception as e:
+            raise ValueError(f"{path}:{lineno}: malformed query line {line!r}: {e}") from e
+        queries.append((name, camera))
     return queries
 
 

@@ -28,6 +28,7 @@ import pycolmap
 from tqdm import tqdm
 
 from .io import open_h5, parse_pairs, read_features, read_keypoints, read_matches
+from .matching import dedupe_pairs
 
 logger = logging.getLogger(__name__)
 
@@ -108,19 +109,11 @@ def _unique_pairs(
     pairs: Iterable[tuple[str, str]], image_ids: dict[str, int], pairs_path: Path
 ) -> list[tuple[str, str]]:
     """Drop self-pairs and a pair's reverse; fail on images the database does not know."""
-    seen: set[tuple[int, int]] = set()
-    unique = []
-    for name0, name1 in pairs:
-        for name in (name0, name1):
-            if name not in image_ids:
-                raise KeyError(f"Image {name!r} of pairs file {pairs_path} is not in the database.")
-        id0, id1 = image_ids[name0], image_ids[name1]
-        key = (min(id0, id1), max(id0, id1))
-        if id0 == id1 or key in seen:
-            continue
-        seen.add(key)
-        unique.append((name0, name1))
-    return unique
+    pairs = list(pairs)
+    for name in (name for pair in pairs for name in pair):
+        if name not in image_ids:
+            raise KeyError(f"Image {name!r} of pairs file {pairs_path} is not in the database.")
+    return dedupe_pairs(pairs)
 
 
 def _read_filtered_matches(

@@ -289,7 +289,8 @@ def time_branches(
     sync, medians = synchronizer(device), {"mamba": {}, "self-attention": {}}
     for size, pair in inputs.items():
         image = model_input(pair, image_size, device)["image0"]
-        x, encoding, _ = net._embed(net._prepare(image, "image0"))
+        prepared = net._prepare(image, "image0")
+        (x, encoding, _), _ = net._embed(prepared, prepared)
         runs = {
             "mamba": lambda x=x: mixer.mamba(x, None),
             "self-attention": lambda x=x, encoding=encoding: mixer.attention(x, encoding, None),

@@ -155,7 +155,7 @@ class SelfAttention(nn.Module):
 
     def forward(self, x: torch.Tensor, encoding: torch.Tensor, mask: torch.Tensor | None):
         qkv = self.Wqkv(x).unflatten(-1, (self.num_heads, -1, 3)).transpose(1, 2)
-        q, k, v = qkv[..., 0], qkv[..., 1], qkv[..., 2]
+        q, k, v = qkv[..., 0], qkv[..., 1], qkv[..., 2].contiguous()  # contiguous: fused kernel
         q, k = apply_rotary(encoding, q), apply_rotary(encoding, k)
         attn_mask = None if mask is None else mask[:, None, None, :]
         context = F.scaled_dot_product_attention(q, k, v, attn_mask=attn_mask)
@@ -231,12 +231,17 @@ class CrossAttention(nn.Module):
 
         qk0, qk1 = heads(self.to_qk(x0)) * self.scale**0.5, heads(self.to_qk(x1)) * self.scale**0.5
         v0, v1 = heads(self.to_v(x0)), heads(self.to_v(x1))
-        sim = torch.einsum("bhid,bhjd->bhij", qk0, qk1)
-        if mask0 is not None:
+        if mask0 is None:
+            # The fused attention kernel twice beats one shared similarity matrix with two
+            # plain softmaxes (CPU and GPU alike); the result is the same.
+            m0 = F.scaled_dot_product_attention(qk0, qk1, v1, scale=1.0)
+            m1 = F.scaled_dot_product_attention(qk1, qk0, v0, scale=1.0)
+        else:  # padded batches: one similarity matrix, masked, read in both directions
+            sim = torch.einsum("bhid,bhjd->bhij", qk0, qk1)
             pair_mask = mask0[:, None, :, None] & mask1[:, None, None, :]
             sim = sim.masked_fill(~pair_mask, mask_fill_value(sim))
-        m0 = torch.softmax(sim, dim=-1) @ v1
-        m1 = torch.softmax(sim.transpose(-2, -1), dim=-1) @ v0
+            m0 = torch.softmax(sim, dim=-1) @ v1
+            m1 = torch.softmax(sim.transpose(-2, -1), dim=-1) @ v0
         m0, m1 = (self.to_out(m.transpose(1, 2).flatten(start_dim=-2)) for m in (m0, m1))
         return x0 + self.ffn(torch.cat([x0, m0], -1)), x1 + self.ffn(torch.cat([x1, m1], -1))
 
