@@ -42,24 +42,24 @@ stages:
   - name: matching
     loss: matching
     data: homography
-    steps: 700
+    steps: 1200
     batch_size: 4
     lr: 3.0e-4
     warmup: 100
   - name: scenes
     loss: matching
     data: scenes
-    steps: 150
+    steps: 250
     batch_size: 4
     lr: 1.0e-4
     warmup: 0
   - name: confidence
     loss: confidence
     data: homography
-    steps: 100
+    steps: 120
     batch_size: 4
     lr: 1.0e-3
     warmup: 0
-validate_every: 100
+validate_every: 150
 checkpoint_every: 50
 precision: bf16
