@@ -13,6 +13,7 @@ import numpy as np
 import pytest
 
 from mambaglue_loc.eval import homography as ev
+from mambaglue_loc.geometry import warp_points
 from mambaglue_loc.train.trainer import load_conf
 
 
@@ -38,7 +39,7 @@ def test_pair_metrics_with_planted_wrong_matches():
     H = np.array([[0.9, 0.1, 20.0], [-0.05, 1.1, 10.0], [1e-4, 5e-5, 1.0]])
     grid = np.stack(np.meshgrid(40 + 80 * np.arange(8), 40 + 90 * np.arange(5)), -1)
     k0 = grid.reshape(-1, 2).astype(np.float64)  # 40 points, >= 80 px apart
-    k1 = ev.warp(k0, H) + rng.normal(0, 0.3, (40, 2))
+    k1 = warp_points(k0, H) + rng.normal(0, 0.3, (40, 2))
     matches0 = np.arange(40)
     matches0[30:] = -1  # 10 unmatched
     wrong = [0, 5, 10, 15, 20]

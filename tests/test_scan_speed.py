@@ -36,7 +36,7 @@ def test_inference_does_not_touch_inputs():
     copies = [t.clone() for t in args]
     with torch.no_grad():
         selective_scan(*args)
-    assert all(torch.equal(a, c) for a, c in zip(args, copies))
+    assert all(torch.equal(a, c) for a, c in zip(args, copies, strict=True))
 
 
 def test_training_path_gradients_equal_reference():
@@ -47,7 +47,7 @@ def test_training_path_gradients_equal_reference():
     for t in args:
         t.grad = None
     (selective_scan_reference(*args) * weight).sum().backward()
-    for got, want in zip(fast, args):
+    for got, want in zip(fast, args, strict=True):
         assert torch.allclose(got, want.grad, atol=1e-3, rtol=1e-4)
 
 

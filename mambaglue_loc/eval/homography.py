@@ -26,15 +26,14 @@ import sys
 import time
 from pathlib import Path
 
-import cv2
 import h5py
 import numpy as np
-import pycolmap
 import torch
 from tqdm import tqdm
 
 from .. import io, matching
 from ..extraction import confs as extraction_confs
+from ..geometry import corner_error, estimate_homography, warp_points
 from ..matchers import get_matcher
 from ..presets import CONFIG_DIR, merge
 from ..train.data import (
@@ -167,51 +166,12 @@ def error_auc(errors: np.ndarray | list[float], thresholds: tuple[float, ...]) -
     return aucs
 
 
-def warp(points: np.ndarray, H: np.ndarray) -> np.ndarray:
-    p = np.c_[points, np.ones(len(points))] @ H.T
-    return p[:, :2] / p[:, 2:]
-
-
 def reprojection_error(p0: np.ndarray, p1: np.ndarray, H_1from0: np.ndarray) -> np.ndarray:
     """Symmetric error of matched points: the mean of |H p0 - p1| and |H^-1 p1 - p0|."""
     p0, p1 = p0.astype(np.float64), p1.astype(np.float64)
-    forward = np.linalg.norm(warp(p0, H_1from0) - p1, axis=1)
-    backward = np.linalg.norm(warp(p1, np.linalg.inv(H_1from0)) - p0, axis=1)
+    forward = np.linalg.norm(warp_points(p0, H_1from0) - p1, axis=1)
+    backward = np.linalg.norm(warp_points(p1, np.linalg.inv(H_1from0)) - p0, axis=1)
     return (forward + backward) / 2
-
-
-def corner_error(H: np.ndarray | None, H_gt: np.ndarray, size) -> float:
-    """Mean distance of the four image corners mapped by `H` and by `H_gt` (inf: no H)."""
-    if H is None or not np.all(np.isfinite(H)):
-        return math.inf
-    w, h = (float(v) for v in size)
-    corners = np.array([[0, 0], [w, 0], [w, h], [0, h]], np.float64)
-    return float(np.linalg.norm(warp(corners, H) - warp(corners, H_gt), axis=1).mean())
-
-
-def estimate_homography(
-    p0: np.ndarray, p1: np.ndarray, method: str, threshold: float
-) -> np.ndarray | None:
-    """`pycolmap` (LO-RANSAC), `opencv` (USAC_MAGSAC) or `dlt` (least squares on all
-    matches, no outlier rejection); seeded, so reruns agree."""
-    if len(p0) < 4:
-        return None
-    p0, p1 = p0.astype(np.float64), p1.astype(np.float64)
-    if method == "pycolmap":
-        options = pycolmap.RANSACOptions()
-        options.max_error, options.random_seed = threshold, 0
-        result = pycolmap.estimate_homography_matrix(p0, p1, options)
-        return None if result is None else result["H"]
-    cv2.setRNGSeed(0)
-    if method == "opencv":
-        H, _ = cv2.findHomography(
-            p0, p1, cv2.USAC_MAGSAC, threshold, maxIters=10_000, confidence=0.9999
-        )
-    elif method == "dlt":
-        H, _ = cv2.findHomography(p0, p1, 0)
-    else:
-        raise ValueError(f"Unknown homography estimator {method!r} (pycolmap | opencv | dlt)")
-    return H
 
 
 def pair_metrics(

@@ -11,12 +11,9 @@ from __future__ import annotations
 
 import numpy as np
 
+from ..geometry import warp_points
+
 UNMATCHABLE, IGNORE = -1, -2
-
-
-def warp_points(points: np.ndarray, H: np.ndarray) -> np.ndarray:
-    homogeneous = np.concatenate([points, np.ones_like(points[:, :1])], 1) @ H.T
-    return homogeneous[:, :2] / homogeneous[:, 2:].clip(1e-8)
 
 
 def _inside(points: np.ndarray, size: tuple[int, int]) -> np.ndarray:

@@ -18,12 +18,11 @@ import os
 import time
 from pathlib import Path
 
-import cv2
-import numpy as np
 import torch
 import yaml
 from tqdm import tqdm
 
+from ..geometry import corner_error, estimate_homography
 from ..models.mambaglue import FEATURES, LightGlue, MambaGlue, filter_matches
 from ..precision import autocast
 from ..presets import CONFIG_DIR, merge
@@ -119,32 +118,11 @@ def match_metrics(log_assignment: torch.Tensor, batch: dict, threshold: float) -
             valid = predicted[b]
             k0 = batch["image0"]["keypoints"][b][valid].numpy()
             k1 = batch["image1"]["keypoints"][b][m0[b][valid]].numpy()
-            ok.append(
-                float(
-                    homography_corner_error(
-                        k0, k1, batch["H_1from0"][b].numpy(), batch["image0"]["image_size"][b]
-                    )
-                    < 3
-                )
-            )
+            H = estimate_homography(k0, k1, "opencv", 3.0)
+            size = batch["image0"]["image_size"][b].tolist()
+            ok.append(float(corner_error(H, batch["H_1from0"][b].numpy(), size) < 3))
         metrics["H_acc@3px"] = torch.tensor(ok).mean()
     return metrics
-
-
-def homography_corner_error(k0: np.ndarray, k1: np.ndarray, H_gt: np.ndarray, size) -> float:
-    if len(k0) < 4:
-        return math.inf
-    H, _ = cv2.findHomography(k0, k1, cv2.USAC_MAGSAC, 3.0, maxIters=2000, confidence=0.9999)
-    if H is None:
-        return math.inf
-    w, h = (float(v) for v in size)
-    corners = np.array([[0, 0, 1], [w, 0, 1], [w, h, 1], [0, h, 1]], np.float64)
-
-    def warp(M):
-        p = corners @ M.T
-        return p[:, :2] / p[:, 2:]
-
-    return float(np.linalg.norm(warp(H) - warp(H_gt), axis=1).mean())
 
 
 @torch.no_grad()
