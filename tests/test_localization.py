@@ -8,7 +8,7 @@ import pycolmap
 import pytest
 import toy_scene as ts
 
-from mambaglue_loc import localization, triangulation
+from mambaglue_loc import localization
 from mambaglue_loc.evaluation import pose_errors, read_poses
 from mambaglue_loc.io import CorruptFileError
 
@@ -16,11 +16,7 @@ from mambaglue_loc.io import CorruptFileError
 @pytest.fixture(scope="module")
 def toy(tmp_path_factory):
     root = tmp_path_factory.mktemp("toy")
-    files = ts.write_all(root)
-    files["sfm"] = triangulation.main(
-        root / "sfm", files["reference"], files["images"], files["db_pairs"], files["features"],
-        files["matches"],
-    )  # fmt: skip
+    files = ts.write_triangulated(root)
     return files
 
 

@@ -6,17 +6,13 @@ import pycolmap
 import pytest
 import toy_scene as ts
 
-from mambaglue_loc import localization, triangulation, visualization
+from mambaglue_loc import localization, visualization
 
 
 @pytest.fixture(scope="module")
 def toy(tmp_path_factory):
     root = tmp_path_factory.mktemp("toy")
-    files = ts.write_all(root)
-    files["sfm"] = triangulation.main(
-        root / "sfm", files["reference"], files["images"], files["db_pairs"], files["features"],
-        files["matches"],
-    )  # fmt: skip
+    files = ts.write_triangulated(root)
     files["results"] = localization.main(
         files["sfm"], files["queries"], files["query_pairs"], files["features"], files["matches"],
         root / "results.txt",

@@ -198,3 +198,15 @@ def write_all(root: Path, num_wrong: int = 30, seed: int = 0) -> dict:
         "queries": root / "queries.txt",
         "ground_truth": root / "query_poses.txt",
     }
+
+
+def write_triangulated(root: Path) -> dict:
+    """`write_all`, then the toy model triangulated with our pipeline step (key "sfm")."""
+    from mambaglue_loc import triangulation
+
+    files = write_all(root)
+    files["sfm"] = triangulation.main(
+        root / "sfm", files["reference"], files["images"], files["db_pairs"], files["features"],
+        files["matches"],
+    )  # fmt: skip
+    return files
