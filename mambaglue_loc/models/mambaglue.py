@@ -489,7 +489,7 @@ class MambaGlue(nn.Module):
         geometry = torch.cat(geometry, -1)
         order = token_order(position, desc, mask, self.tie_break.to(desc.device))
 
-        def gather(t):  # noqa: E306 - tiny local helper
+        def gather(t):  # the tokens in scan order
             return t.gather(1, order.view(b, m, *[1] * (t.ndim - 2)).expand_as(t))
 
         return {
