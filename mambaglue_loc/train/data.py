@@ -158,8 +158,14 @@ def textured_photos(photos: PhotoCache, extractor: SIFT, min_keypoints: int) -> 
 def homography_pair(photos: PhotoCache, index: int, seed: int, conf: dict, extractor: SIFT):
     """Resamples (with the same generator) until both images have enough matches."""
     rng = np.random.default_rng([seed, index])
-    for _ in range(20):
-        pair = _homography_pair(photos, rng, conf, extractor)
+    return _with_enough_matches(lambda: _homography_pair(photos, rng, conf, extractor), conf, 20)
+
+
+def _with_enough_matches(draw, conf: dict, tries: int):
+    """The first of up to `tries` draws with `min_matches` ground-truth matches (else the last):
+    a pair without matches teaches nothing."""
+    for _ in range(tries):
+        pair = draw()
         if (pair[1] >= 0).sum() >= conf["min_matches"]:
             break
     return pair
@@ -205,11 +211,9 @@ def scene_pair(scenes: dict, index: int, seed: int, conf: dict, extractor: SIFT)
     if scene_seed not in scenes:
         scenes.clear()  # one scene in memory at a time; consecutive indices share it
         scenes[scene_seed] = synthetic.build_scene(scene_seed, conf.get("scene_conf"))
-    for _ in range(10):
-        pair = _scene_pair(scenes[scene_seed], rng, conf, extractor)
-        if (pair[1] >= 0).sum() >= conf["min_matches"]:
-            break
-    return pair
+    return _with_enough_matches(
+        lambda: _scene_pair(scenes[scene_seed], rng, conf, extractor), conf, 10
+    )
 
 
 def _scene_pair(scene, rng: np.random.Generator, conf: dict, extractor: SIFT):
@@ -352,12 +356,17 @@ class CachedPairs(torch.utils.data.Dataset):
         return item
 
 
-def cache_paths(conf: dict, kind: str, split: str) -> list[Path]:
-    """The shard files of a cache; a cache is named by its data conf, so changing the conf
-    never reuses stale pairs."""
+def cache_base(conf: dict, kind: str, split: str) -> Path:
+    """A cache's name before sharding: named by its data conf, so changing the conf never
+    reuses stale pairs (the pair counts are left out: pair i does not depend on them)."""
     identity = {k: v for k, v in conf["data"][kind].items() if not k.endswith("_pairs")}
     digest = hashlib.md5(repr((sorted(identity.items()), conf["seed"])).encode()).hexdigest()[:8]
-    base = Path(conf["cache_dir"]) / f"{kind}-{split}-{digest}.h5"
+    return Path(conf["cache_dir"]) / f"{kind}-{split}-{digest}.h5"
+
+
+def cache_paths(conf: dict, kind: str, split: str) -> list[Path]:
+    """The shard files of a cache."""
+    base = cache_base(conf, kind, split)
     return [shard_path(base, k, conf["cache_shards"]) for k in range(conf["cache_shards"])]
 
 
@@ -368,10 +377,15 @@ def _build_shard(args: tuple) -> None:
     if split == "val" and kind == "scenes":
         data_conf["scene_seeds"] = data_conf["val_scene_seeds"]
     seed = conf["seed"] + (0 if split == "train" else 10_000)
-    base = cache_paths(conf, kind, split)[0]
-    base = base.with_name(base.name.replace(f"-0of{conf['cache_shards']}", ""))
     build_cache(
-        base, kind, data_conf, split, data_conf[f"{split}_pairs"], seed, shard, conf["cache_shards"]
+        cache_base(conf, kind, split),
+        kind,
+        data_conf,
+        split,
+        data_conf[f"{split}_pairs"],
+        seed,
+        shard,
+        conf["cache_shards"],
     )
 
 
