@@ -33,8 +33,7 @@ from tqdm import tqdm
 
 from ..extractors import SIFT
 from ..io import atomic_output, write_text_atomic
-from ..matchers.learned import PRESETS
-from ..models.mambaglue import FEATURES, WEIGHTS_DIR, MambaGlue
+from ..models.mambaglue import FEATURES, PRESETS, WEIGHTS_DIR, MambaGlue
 from ..precision import autocast, cpu_has_bf16
 from ..presets import load_preset
 from ..synthetic import build_scene, intrinsics, render_view, sample_camera_poses

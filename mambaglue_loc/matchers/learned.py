@@ -12,12 +12,10 @@ import logging
 
 import torch
 
-from ..models.mambaglue import FEATURES, LightGlue, MambaGlue
+from ..models.mambaglue import PRESETS
 from ..precision import autocast
 
 logger = logging.getLogger(__name__)
-
-PRESETS = {"mambaglue": MambaGlue, "lightglue": LightGlue}
 
 
 class LearnedMatcher(torch.nn.Module):
@@ -44,7 +42,7 @@ class LearnedMatcher(torch.nn.Module):
         model_conf = dict(conf["model"])
         if conf["allow_random_weights"]:
             logger.warning("Matcher %s runs with RANDOM weights (tests only)", conf["preset"])
-            self.net = cls(**{**FEATURES.get(conf["features"], {}), **model_conf, "weights": None})
+            self.net = cls.untrained(conf["features"], **model_conf)
         else:
             if conf["weights"] is not None:
                 model_conf["weights"] = conf["weights"]

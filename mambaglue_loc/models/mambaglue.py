@@ -407,6 +407,11 @@ class MambaGlue(nn.Module):
         if checkpoint is not None:
             self._load_checkpoint(checkpoint)
 
+    @classmethod
+    def untrained(cls, features: str | None = None, **conf) -> MambaGlue:
+        """A randomly initialised model shaped for `features` (for training and tests)."""
+        return cls(**{**FEATURES.get(features, {}), **conf, "weights": None})
+
     @property
     def preset_name(self) -> str:
         return "mambaglue" if self.conf["mixer"] == "mamba_attention" else "lightglue"
@@ -665,3 +670,6 @@ class LightGlue(MambaGlue):
         "mixer": "attention",
         "confidence_head": "linear",
     }
+
+
+PRESETS = {"mambaglue": MambaGlue, "lightglue": LightGlue}  # one code path, two presets

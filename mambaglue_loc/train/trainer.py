@@ -23,15 +23,13 @@ import yaml
 from tqdm import tqdm
 
 from ..geometry import corner_error, estimate_homography
-from ..models.mambaglue import FEATURES, LightGlue, MambaGlue, filter_matches
+from ..models.mambaglue import PRESETS, MambaGlue, filter_matches
 from ..precision import autocast
 from ..presets import CONFIG_DIR, merge
 from .data import CachedPairs, build_caches, cache_paths
 from .losses import LOSSES
 
 logger = logging.getLogger(__name__)
-
-MODELS = {"mambaglue": MambaGlue, "lightglue": LightGlue}
 
 
 # ---------------------------------------------------------------------------------------------
@@ -63,7 +61,7 @@ def build_model(model_conf: dict) -> MambaGlue:
     """A randomly initialised model of the conf's preset (weights are what training makes)."""
     conf = dict(model_conf)
     preset, features = conf.pop("preset"), conf.pop("features", None)
-    return MODELS[preset](**{**FEATURES.get(features, {}), **conf, "weights": None})
+    return PRESETS[preset].untrained(features, **conf)
 
 
 # ---------------------------------------------------------------------------------------------
