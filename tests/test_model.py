@@ -142,15 +142,39 @@ def test_shuffled_keypoints_give_the_same_matches_permuted(cls):
 
 
 def test_gradients_reach_every_parameter():
+    """After one step (the residual updates start at zero, so the first step only moves the
+    last linear of each update MLP), every parameter gets a gradient."""
     model = MambaGlue(**SMALL).train()
-    out = model(matched_pair(20))
-    loss = sum(la[:, :-1, :-1].logsumexp(-1).mean() + la[:, :-1, -1].mean()
-               for la in out["log_assignments"])  # fmt: skip
-    loss = loss + sum(c.mean() for c in out["confidence_logits0"] + out["confidence_logits1"])
-    loss.backward()
+    optimizer = torch.optim.SGD(model.parameters(), lr=0.1)
+    for _ in range(2):
+        optimizer.zero_grad()
+        out = model(matched_pair(20))
+        loss = sum(la[:, :-1, :-1].logsumexp(-1).mean() + la[:, :-1, -1].mean()
+                   for la in out["log_assignments"])  # fmt: skip
+        loss = loss + sum(c.mean() for c in out["confidence_logits0"] + out["confidence_logits1"])
+        loss.backward()
+        optimizer.step()
     missing = [n for n, p in model.named_parameters() if p.grad is None or not p.grad.abs().sum()]
     assert not missing
     assert any(n.startswith("layers.0.mixer.mamba.A_log") for n, _ in model.named_parameters())
+
+
+@pytest.mark.parametrize("cls", [MambaGlue, LightGlue])
+def test_untrained_model_is_a_descriptor_nearest_neighbour_matcher(cls):
+    """The initialisation training starts from: the layers pass the descriptors through, so
+    noisy copies of image 0's descriptors, moved and shuffled, are matched back."""
+    torch.manual_seed(0)
+    model = cls.untrained(**{**SMALL, "input_dim": 64}, depth_confidence=-1, width_confidence=-1)
+    image0 = make_image(1, 60, seed=1, dim=64)
+    perm = torch.randperm(60)
+    image1 = {k: v.clone() for k, v in image0.items()}
+    image1["keypoints"] = torch.rand(1, 60, 2) * torch.tensor([640.0, 480.0])
+    noisy = image0["descriptors"][:, perm] + 0.05 * torch.randn(1, 60, 64)
+    image1["descriptors"] = torch.nn.functional.normalize(noisy, dim=-1)
+    with torch.inference_mode():
+        m0 = model.eval()({"image0": image0, "image1": image1})["matches0"][0]
+    expected = perm.argsort()  # keypoint i of image 0 is keypoint expected[i] of image 1
+    assert (m0 == expected).float().mean() > 0.9
 
 
 def test_exit_test_stops_early_when_confident_and_never_when_disabled():

@@ -402,10 +402,32 @@ class MambaGlue(nn.Module):
         )
         tie_break = torch.randn(conf["input_dim"], generator=torch.Generator().manual_seed(0))
         self.register_buffer("tie_break", tie_break, persistent=False)
+        self._start_as_descriptor_matcher()
         thresholds = [self.confidence_threshold(i) for i in range(n_layers)]
         self.register_buffer("confidence_thresholds", torch.tensor(thresholds), persistent=False)
         if checkpoint is not None:
             self._load_checkpoint(checkpoint)
+
+    @torch.no_grad()
+    def _start_as_descriptor_matcher(self, similarity_scale: float = 50.0) -> None:
+        """Initialise so that the untrained model is a dual-softmax nearest-neighbour matcher.
+
+        The last linear of every update MLP starts at zero (each layer is the identity, as in
+        zero-init residual networks) and each assignment projection is a scaled identity, so
+        the log assignment starts as `similarity_scale` x the descriptors' cosine similarity.
+        Training then learns the context on top of a working matcher instead of first having
+        to recover the descriptors from random updates: with our CPU budget this is the
+        difference between a matcher below and above the ratio test.
+        """
+        for layer in self.layers:
+            for ffn in (layer.mixer.ffn, layer.cross.ffn):
+                nn.init.zeros_(ffn[-1].weight)
+                nn.init.zeros_(ffn[-1].bias)
+        dim = self.conf["descriptor_dim"]
+        gain = (similarity_scale * dim**0.5) ** 0.5  # undoes the 1/d**0.25 of each side
+        for assignment in self.log_assignment:
+            assignment.final_proj.weight.copy_(torch.eye(dim) * gain)
+            nn.init.zeros_(assignment.final_proj.bias)
 
     @classmethod
     def untrained(cls, features: str | None = None, **conf) -> MambaGlue:

@@ -42,21 +42,21 @@ stages:
   - name: matching
     loss: matching
     data: homography
-    steps: 1200
+    steps: 1800
     batch_size: 4
     lr: 3.0e-4
     warmup: 100
   - name: scenes
     loss: matching
     data: scenes
-    steps: 250
+    steps: 450
     batch_size: 4
     lr: 1.0e-4
     warmup: 0
   - name: confidence
     loss: confidence
     data: homography
-    steps: 120
+    steps: 150
     batch_size: 4
     lr: 1.0e-3
     warmup: 0
