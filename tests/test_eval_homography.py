@@ -121,7 +121,7 @@ def test_command_end_to_end(tmp_path, monkeypatch):
     ]  # fmt: skip
     assert ev.main(argv) == output
     text = output.read_text()
-    assert "RANDOM weights" in text and "| mambaglue (full depth) |" in text
+    assert "UNTRAINED" in text and "| mambaglue (full depth) |" in text
     assert "**day**" in text and "**night**" in text and "| nn-ratio |" in text
     report = json.loads(output.with_suffix(".json").read_text())
     assert report["num_pairs"] == 2 and report["photos"]["val_photos"] == 3

@@ -56,3 +56,18 @@ def test_shipped_weights_match_the_fixed_pair_as_recorded(cls):
     k1 = data["image1"]["keypoints"][0].numpy()[m0[valid]]
     correct = np.linalg.norm(warp_points(k0, H) - k1, axis=1) < 3
     assert valid.sum() >= 50 and correct.mean() > 0.8
+
+
+def record() -> None:
+    """Re-record the fixture after retraining: `python -m tests.test_shipped_weights`."""
+    torch.set_num_threads(1)
+    data = fixed_pair()
+    recorded = {}
+    for name, cls in (("mambaglue", MambaGlue), ("lightglue", LightGlue)):
+        with torch.inference_mode():
+            recorded[name] = cls(features="sift").eval()(data)["matches0"][0].numpy()
+    np.savez_compressed(RECORDED, **recorded)
+
+
+if __name__ == "__main__":
+    record()

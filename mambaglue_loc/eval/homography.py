@@ -297,7 +297,11 @@ def markdown_tables(report: dict) -> str:
         f"{robust} threshold {report['ransac_th']:g} px, device {report['device']}.",
     ]
     if report["random_weights"]:
-        lines += ["", "**Learned matchers ran with RANDOM weights (a test run): not a result.**"]
+        lines += [
+            "",
+            "**Learned matchers ran UNTRAINED (the initialisation: nearest neighbours of the "
+            "descriptors by dual softmax), not with their weights.**",
+        ]
     for condition, rows in report["results"].items():
         lines += [
             "",
@@ -448,7 +452,7 @@ def main(argv: list[str] | None = None) -> Path:
     parser.add_argument(
         "--random_weights",
         action="store_true",
-        help="learned presets with random weights (tests only)",
+        help="learned presets untrained (their initialisation): tests and baselines",
     )
     parser.add_argument(
         "--full_depth",

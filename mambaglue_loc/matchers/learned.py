@@ -3,7 +3,7 @@
 Inference options: `precision` ("fp32"; "bf16" autocast, on CUDA or a CPU with AMX /
 AVX-512-BF16; "fp16" autocast on CUDA; "auto" = fp16 on CUDA, fp32 on CPU), `compile`
 (`torch.compile`, opt-in), and always `torch.inference_mode`. Without shipped weights a preset
-refuses to run unless `allow_random_weights` is set (for tests).
+refuses to run unless `allow_random_weights` is set (tests, and the untrained baseline).
 """
 
 from __future__ import annotations
@@ -23,7 +23,7 @@ class LearnedMatcher(torch.nn.Module):
         "preset": "mambaglue",  # mambaglue | lightglue
         "features": "sift",  # the shipped weight set, e.g. weights/mambaglue_sift.pth
         "weights": None,  # another weights name or path; None = the shipped ones
-        "allow_random_weights": False,  # a random model, for tests only
+        "allow_random_weights": False,  # the untrained model, for tests and baselines
         "precision": "fp32",  # fp32 | bf16 | fp16 | auto
         "compile": False,
         "model": {},  # model conf overrides: depth_confidence, width_confidence, ...
@@ -41,7 +41,7 @@ class LearnedMatcher(torch.nn.Module):
         cls = PRESETS[conf["preset"]]
         model_conf = dict(conf["model"])
         if conf["allow_random_weights"]:
-            logger.warning("Matcher %s runs with RANDOM weights (tests only)", conf["preset"])
+            logger.warning("Matcher %s runs UNTRAINED (tests and baselines only)", conf["preset"])
             self.net = cls.untrained(conf["features"], **model_conf)
         else:
             if conf["weights"] is not None:
