@@ -353,8 +353,8 @@ def render_report(result: dict, command: str, info: dict[str, str]) -> str:
         "- weights: "
         + (
             f"**random** for {', '.join(random)} (no shipped weights in mambaglue_loc/weights/): "
-            "timings are valid, but a random model is never confident, so the exit-test rows "
-            "run (nearly) full depth and the match counts mean nothing"
+            "timings are valid, but an untrained model's confidence heads are random, so the "
+            "exit-test rows say little"
             if random
             else "shipped (mambaglue_loc/weights/)"
         )
