@@ -39,16 +39,20 @@ def fixed_pair() -> dict:
     return data
 
 
+def shipped_matches0(cls, data: dict) -> np.ndarray:
+    """matches0 of the shipped weights of `cls` on the fixed pair, as recorded and as tested."""
+    torch.set_num_threads(1)
+    with torch.inference_mode():
+        return cls(features="sift").eval()(data)["matches0"][0].numpy()
+
+
 @pytest.mark.parametrize("cls", [MambaGlue, LightGlue])
 def test_shipped_weights_match_the_fixed_pair_as_recorded(cls):
-    name = "mambaglue" if cls is MambaGlue else "lightglue"
+    name = cls.default_conf["name"]
     if not (WEIGHTS_DIR / f"{name}_sift.pth").exists():
         pytest.fail(f"No shipped weights {WEIGHTS_DIR / f'{name}_sift.pth'}")
-    torch.set_num_threads(1)
-    model = cls(features="sift").eval()
     data = fixed_pair()
-    with torch.inference_mode():
-        m0 = model(data)["matches0"][0].numpy()
+    m0 = shipped_matches0(cls, data)
     recorded = np.load(RECORDED)[name]
     assert (m0 == recorded).mean() > 0.98  # stable (allows a rare tie across CPUs)
     valid = m0 > -1
@@ -60,12 +64,10 @@ def test_shipped_weights_match_the_fixed_pair_as_recorded(cls):
 
 def record() -> None:
     """Re-record the fixture after retraining: `python -m tests.test_shipped_weights`."""
-    torch.set_num_threads(1)
     data = fixed_pair()
-    recorded = {}
-    for name, cls in (("mambaglue", MambaGlue), ("lightglue", LightGlue)):
-        with torch.inference_mode():
-            recorded[name] = cls(features="sift").eval()(data)["matches0"][0].numpy()
+    recorded = {
+        cls.default_conf["name"]: shipped_matches0(cls, data) for cls in (MambaGlue, LightGlue)
+    }
     np.savez_compressed(RECORDED, **recorded)
 
 

@@ -431,7 +431,8 @@ class MambaGlue(nn.Module):
 
     @classmethod
     def untrained(cls, features: str | None = None, **conf) -> MambaGlue:
-        """A randomly initialised model shaped for `features` (for training and tests)."""
+        """An untrained model shaped for `features`, initialised as a descriptor matcher
+        (`_start_as_descriptor_matcher`): what training starts from, and what tests use."""
         return cls(**{**FEATURES.get(features, {}), **conf, "weights": None})
 
     @property
@@ -451,7 +452,7 @@ class MambaGlue(nn.Module):
         if not path.exists():
             raise FileNotFoundError(
                 f"No weights at {path}. Shipped weights live in {WEIGHTS_DIR}; train new ones with "
-                "`python -m mambaglue_loc.train`, or pass weights=None for a random model."
+                "`python -m mambaglue_loc.train`, or pass weights=None for an untrained model."
             )
         checkpoint = torch.load(path, map_location="cpu", weights_only=True)
         checkpoint["path"] = path

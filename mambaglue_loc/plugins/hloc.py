@@ -74,7 +74,7 @@ class MambaGlueMatcher(BaseModel):
         "preset": "mambaglue",  # mambaglue | lightglue
         "features": "sift",  # the shipped weight set
         "weights": None,  # another weights name or path
-        "allow_random_weights": False,  # a random model, for tests only
+        "allow_random_weights": False,  # the untrained model, for tests only
         "scale_convention": "colmap",  # colmap: hloc's sift features; opencv: ours
         "precision": "fp32",  # fp32 | bf16 | fp16 | auto
         "depth_confidence": None,  # None: the model's default (0.95); -1: full depth

@@ -58,7 +58,7 @@ def load_conf(path: str | Path, overrides: list[str] = ()) -> dict:
 
 
 def build_model(model_conf: dict) -> MambaGlue:
-    """A randomly initialised model of the conf's preset (weights are what training makes)."""
+    """An untrained model of the conf's preset (weights are what training makes)."""
     conf = dict(model_conf)
     preset, features = conf.pop("preset"), conf.pop("features", None)
     return PRESETS[preset].untrained(features, **conf)
