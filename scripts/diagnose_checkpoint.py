@@ -3,10 +3,11 @@
     python scripts/diagnose_checkpoint.py --conf configs/train/mambaglue_sift.yaml \
         --weights runs/mambaglue_sift/weights.pth      # or a checkpoint.pth; "untrained"
 
-Prints, per layer and filter threshold, the geometric precision at 3 px and the correct matches
-per pair (NN-ratio on the same pairs as the reference), and the mean matchability of labelled
-matches against unmatchable points: a model that has learned context separates the two and
-beats its own untrained initialisation on the precision-vs-correct curve.
+Prints, per layer and filter threshold, the geometric precision at 3 px (symmetric error, as
+the evaluation counts it) and the correct matches per pair (NN-ratio on the same pairs as the
+reference), and the mean matchability of labelled matches against unmatchable points: a model
+that has learned context separates the two and beats its own untrained initialisation on the
+precision-vs-correct curve.
 """
 
 from __future__ import annotations
@@ -16,7 +17,7 @@ import argparse
 import numpy as np
 import torch
 
-from mambaglue_loc.geometry import warp_points
+from mambaglue_loc.eval.homography import CORRECT_PX, reprojection_error
 from mambaglue_loc.matchers.nearest_neighbor import NearestNeighbor
 from mambaglue_loc.models.mambaglue import filter_matches
 from mambaglue_loc.train.data import CachedPairs, cache_paths
@@ -26,14 +27,16 @@ THRESHOLDS = (0.05, 0.1, 0.2, 0.3)
 
 
 def correct_matches(batch: dict, p: int, m0: torch.Tensor) -> tuple[float, int]:
-    """Precision at 3 px and number of correct matches of pair p's matches m0 (input order)."""
+    """Precision and number of correct matches of pair p's matches m0 (input order), with the
+    evaluation's symmetric reprojection error and threshold."""
     valid = (m0 >= 0).numpy()
     k0 = batch["image0"]["keypoints"][p].numpy()[valid]
     k1 = batch["image1"]["keypoints"][p].numpy()[m0.numpy()[valid]]
-    correct = int(
-        (np.linalg.norm(warp_points(k0, batch["H_1from0"][p].numpy()) - k1, axis=1) < 3).sum()
-    )
-    return (correct / len(k0) if len(k0) else 0.0), correct
+    if not len(k0):
+        return 0.0, 0
+    error = reprojection_error(k0, k1, batch["H_1from0"][p].numpy())
+    correct = int((error < CORRECT_PX).sum())
+    return correct / len(k0), correct
 
 
 def main() -> None:

@@ -71,6 +71,20 @@ def test_homography_ground_truth_labels():
     assert gt1.tolist() == [0, IGNORE, UNMATCHABLE]  # point 2 of image 0 leaves the image
 
 
+def test_orientation_picks_the_consistent_duplicate_and_vetoes_the_rest():
+    H = np.array([[0, -1, 400], [1, 0, 0], [0, 0, 1]], float)  # a 90 degree rotation
+    kpts0 = np.array([[100, 100], [100, 100], [200, 150]], float)  # one spot, two orientations
+    kpts1 = np.array([[300, 100], [300, 100], [250, 200]], float)
+    oris0 = np.array([0.0, 45.0, 10.0])
+    oris1 = np.array([135.0, 90.0, 10.0])  # listed in the other order; the last one is off
+    geometric, _ = matches_from_homography(kpts0, kpts1, H, (640, 480), (640, 480), 3.0, 5.0)
+    assert geometric.tolist() == [0, IGNORE, 2]  # ties go to the first index
+    gt0, gt1 = matches_from_homography(
+        kpts0, kpts1, H, (640, 480), (640, 480), 3.0, 5.0, oris0, oris1, 30.0
+    )
+    assert gt0.tolist() == [1, 0, IGNORE] and gt1.tolist() == [1, 0, IGNORE]
+
+
 def test_photo_split_shares_no_photo(tmp_path: Path):
     folder = write_photos(tmp_path / "photos", count=12)
     train_set = discover_photos([folder], "train", 34)

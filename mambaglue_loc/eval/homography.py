@@ -63,13 +63,15 @@ FEATURE_KEYS = ("keypoints", "descriptors", "scores", "scales", "oris")
 def pair_conf(
     train_conf: dict, condition: str, max_keypoints: int, photo_dirs: list[str] | None = None
 ) -> dict:
-    """The training conf's homography data conf, for one evaluation condition."""
+    """The training conf's homography data conf, for one evaluation condition. Held-out pairs
+    are drawn on geometric matches alone (no orientation check): how training labels are made
+    never changes the benchmark."""
     if condition not in CONDITIONS:
         raise ValueError(f"Unknown condition {condition!r}; known: {sorted(CONDITIONS)}")
     conf = {
         k: copy.deepcopy(v)
         for k, v in train_conf["data"]["homography"].items()
-        if not k.endswith("_pairs")
+        if not k.endswith("_pairs") and k != "max_orientation_error"
     }
     conf["max_keypoints"] = max_keypoints
     conf["night_probabilities"] = list(CONDITIONS[condition])

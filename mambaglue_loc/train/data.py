@@ -193,6 +193,9 @@ def _homography_pair(photos: PhotoCache, rng: np.random.Generator, conf: dict, e
         size,
         conf["positive_threshold"],
         conf["negative_threshold"],
+        feats[0]["oris"],
+        feats[1]["oris"],
+        conf.get("max_orientation_error"),
     )
     return feats, gt0, gt1, {"H_1from0": H_1from0, "image_size": np.array(size)}
 
@@ -242,6 +245,9 @@ def _scene_pair(scene, rng: np.random.Generator, conf: dict, extractor: SIFT):
         T_1from0,
         conf["positive_threshold"],
         conf["negative_threshold"],
+        feats[0]["oris"],
+        feats[1]["oris"],
+        conf.get("max_orientation_error"),
     )
     return feats, gt0, gt1, {"T_1from0": T_1from0, "K": K, "image_size": np.array((w, h))}
 

@@ -5,6 +5,13 @@ within `positive_threshold` pixels and they are mutual nearest neighbours (and, 
 agrees); a keypoint is unmatchable (-1) when its projection is farther than
 `negative_threshold` from every keypoint of the other image, falls outside it, or is occluded
 there; anything in between is ignored (-2) by the loss.
+
+SIFT describes a patch in the frame of its detected orientation, and may detect several
+orientations at one spot. A geometric match whose orientations disagree (the orientation of one
+keypoint, carried into the other image, is more than `max_orientation_error` degrees from the
+other's) pairs two descriptors of differently rotated patches: nothing in the descriptors supports
+it, and 16% of the labelled matches of our homography pairs were such pairs. With orientations
+given, those pairs are ignored, and among co-located keypoints the consistent one is the match.
 """
 
 from __future__ import annotations
@@ -26,6 +33,29 @@ def _inside(points: np.ndarray, size: tuple[int, int]) -> np.ndarray:
     )
 
 
+def angle_difference(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """Absolute difference of angles in degrees, in [0, 180]."""
+    return np.abs((a - b + 180) % 360 - 180)
+
+
+def carried_orientations(kpts: np.ndarray, oris: np.ndarray, project, step: float = 2.0):
+    """Orientations (degrees) of `kpts` seen in the other image: the direction between the
+    projections of each keypoint and of a point `step` pixels along its orientation."""
+    theta = np.deg2rad(oris)
+    tips = kpts + step * np.stack([np.cos(theta), np.sin(theta)], 1)
+    delta = project(tips) - project(kpts)
+    return np.rad2deg(np.arctan2(delta[:, 1], delta[:, 0]))
+
+
+def _orientation_error(carried0, oris1, oris0, carried1) -> np.ndarray:
+    """M x N: the larger disagreement of the two directions between carried and detected
+    orientations."""
+    return np.maximum(
+        angle_difference(carried0[:, None], oris1[None]),
+        angle_difference(oris0[:, None], carried1[None]),
+    )
+
+
 def _assign(
     projected0: np.ndarray,
     projected1: np.ndarray,
@@ -35,9 +65,13 @@ def _assign(
     valid1: np.ndarray,
     positive_threshold: float,
     negative_threshold: float,
+    orientation_error: np.ndarray | None = None,
+    max_orientation_error: float | None = None,
 ) -> tuple[np.ndarray, np.ndarray]:
     """Labels from symmetric reprojection distances; `valid` marks projections that land
-    visibly in the other image (invalid ones are unmatchable)."""
+    visibly in the other image (invalid ones are unmatchable). An M x N `orientation_error`
+    (degrees) breaks ties between co-located keypoints (it adds under a pixel) and vetoes
+    matches above `max_orientation_error`, which are then ignored."""
     m, n = len(kpts0), len(kpts1)
     matches0 = np.full(m, IGNORE, np.int64)
     matches1 = np.full(n, IGNORE, np.int64)
@@ -50,9 +84,12 @@ def _assign(
     dist = np.maximum(dist0, dist1)
     dist[~valid0] = np.inf
     dist[:, ~valid1] = np.inf
-    nearest0, nearest1 = dist.argmin(1), dist.argmin(0)
+    cost = dist if orientation_error is None else dist + orientation_error / 181.0
+    nearest0, nearest1 = cost.argmin(1), cost.argmin(0)
     mutual = nearest1[nearest0] == np.arange(m)
     positive = mutual & (dist[np.arange(m), nearest0] < positive_threshold)
+    if orientation_error is not None:
+        positive &= orientation_error[np.arange(m), nearest0] <= max_orientation_error
     matches0[positive] = nearest0[positive]
     matches1[nearest0[positive]] = np.arange(m)[positive]
     matches0[(~positive) & (dist.min(1) > negative_threshold)] = UNMATCHABLE
@@ -68,10 +105,23 @@ def matches_from_homography(
     size1: tuple[int, int],
     positive_threshold: float = 3.0,
     negative_threshold: float = 5.0,
+    oris0: np.ndarray | None = None,
+    oris1: np.ndarray | None = None,
+    max_orientation_error: float | None = None,
 ) -> tuple[np.ndarray, np.ndarray]:
-    """Labels for keypoints of image 0 and 1 where `H` maps pixels of image 0 to image 1."""
-    projected0 = warp_points(kpts0, H)
-    projected1 = warp_points(kpts1, np.linalg.inv(H))
+    """Labels for keypoints of image 0 and 1 where `H` maps pixels of image 0 to image 1;
+    with orientations (degrees) and `max_orientation_error`, orientation-inconsistent matches
+    are ignored."""
+    H_inv = np.linalg.inv(H)
+    projected0, projected1 = warp_points(kpts0, H), warp_points(kpts1, H_inv)
+    orientation_error = None
+    if max_orientation_error is not None:
+        orientation_error = _orientation_error(
+            carried_orientations(kpts0, oris0, lambda p: warp_points(p, H)),
+            oris1,
+            oris0,
+            carried_orientations(kpts1, oris1, lambda p: warp_points(p, H_inv)),
+        )
     return _assign(
         projected0,
         projected1,
@@ -81,31 +131,47 @@ def matches_from_homography(
         _inside(projected1, size0),
         positive_threshold,
         negative_threshold,
+        orientation_error,
+        max_orientation_error,
     )
 
 
-def _project_with_depth(kpts, depth_self, K_self, K_other, T_other_from_self, depth_other):
-    """Project keypoints through their depth into the other camera; returns the pixels and
-    whether the point is visible there (in front, inside, and not occluded)."""
-    h, w = depth_self.shape
+def _depth_at(kpts: np.ndarray, depth: np.ndarray) -> np.ndarray:
+    """Depth (z) under each keypoint; NaN where there is none."""
+    h, w = depth.shape
     xi = np.clip(np.round(kpts[:, 0]).astype(int), 0, w - 1)
     yi = np.clip(np.round(kpts[:, 1]).astype(int), 0, h - 1)
-    z = depth_self[yi, xi].astype(np.float64)
-    has_depth = np.isfinite(z) & (z > 0)
+    z = depth[yi, xi].astype(np.float64)
+    return np.where(np.isfinite(z) & (z > 0), z, np.nan)
+
+
+def _reproject(pixels, z, K_self, K_other, T_other_from_self):
+    """Pixels at depth z in one camera, seen from the other: pixels and their depth there."""
+    rays = np.concatenate([pixels, np.ones_like(pixels[:, :1])], 1) @ np.linalg.inv(K_self).T
+    points = (rays * z[:, None]) @ T_other_from_self[:3, :3].T + T_other_from_self[:3, 3]
+    projected = points @ K_other.T
+    return projected[:, :2] / np.clip(projected[:, 2:], 1e-8, None), points[:, 2]
+
+
+def _project_with_depth(kpts, depth_self, K_self, K_other, T_other_from_self, depth_other):
+    """Project keypoints through their depth into the other camera; returns the pixels, whether
+    the point is visible there (in front, inside, and not occluded), and the projection of
+    any points at the keypoints' depths (for carrying orientations)."""
+    z = _depth_at(kpts, depth_self)
+    has_depth = np.isfinite(z)
     z = np.where(has_depth, z, 1.0)
-    rays = np.concatenate([kpts, np.ones_like(kpts[:, :1])], 1) @ np.linalg.inv(K_self).T
-    points = rays * z[:, None]
-    points_other = points @ T_other_from_self[:3, :3].T + T_other_from_self[:3, 3]
-    z_other = points_other[:, 2]
-    pixels = points_other @ K_other.T
-    pixels = pixels[:, :2] / np.clip(pixels[:, 2:], 1e-8, None)
+    pixels, z_other = _reproject(kpts, z, K_self, K_other, T_other_from_self)
     ho, wo = depth_other.shape
     visible = has_depth & (z_other > 1e-3) & _inside(pixels, (wo, ho))
     xo = np.clip(np.round(pixels[:, 0]).astype(int), 0, wo - 1)
     yo = np.clip(np.round(pixels[:, 1]).astype(int), 0, ho - 1)
     observed = depth_other[yo, xo].astype(np.float64)
     consistent = np.isfinite(observed) & (np.abs(observed - z_other) < 0.05 * z_other)
-    return pixels, visible & consistent
+
+    def project(points: np.ndarray) -> np.ndarray:
+        return _reproject(points, z, K_self, K_other, T_other_from_self)[0]
+
+    return pixels, visible & consistent, project
 
 
 def matches_from_depth(
@@ -118,10 +184,25 @@ def matches_from_depth(
     T_1from0: np.ndarray,
     positive_threshold: float = 3.0,
     negative_threshold: float = 5.0,
+    oris0: np.ndarray | None = None,
+    oris1: np.ndarray | None = None,
+    max_orientation_error: float | None = None,
 ) -> tuple[np.ndarray, np.ndarray]:
-    """Labels from per-image depth (z, metres; 0 = none) and the relative pose (4x4)."""
-    projected0, valid0 = _project_with_depth(kpts0, depth0, K0, K1, T_1from0, depth1)
-    projected1, valid1 = _project_with_depth(kpts1, depth1, K1, K0, np.linalg.inv(T_1from0), depth0)
+    """Labels from per-image depth (z, metres; 0 = none) and the relative pose (4x4); with
+    orientations (degrees) and `max_orientation_error`, orientation-inconsistent matches are
+    ignored (orientations are carried at the keypoint's depth)."""
+    projected0, valid0, project0 = _project_with_depth(kpts0, depth0, K0, K1, T_1from0, depth1)
+    projected1, valid1, project1 = _project_with_depth(
+        kpts1, depth1, K1, K0, np.linalg.inv(T_1from0), depth0
+    )
+    orientation_error = None
+    if max_orientation_error is not None:
+        orientation_error = _orientation_error(
+            carried_orientations(kpts0, oris0, project0),
+            oris1,
+            oris0,
+            carried_orientations(kpts1, oris1, project1),
+        )
     return _assign(
         projected0,
         projected1,
@@ -131,4 +212,6 @@ def matches_from_depth(
         valid1,
         positive_threshold,
         negative_threshold,
+        orientation_error,
+        max_orientation_error,
     )

@@ -22,6 +22,7 @@ data:
     max_keypoints: 512
     positive_threshold: 3.0
     negative_threshold: 5.0
+    max_orientation_error: 30.0  # degrees; orientation-inconsistent matches are ignored
     min_matches: 16
     train_pairs: 2000
     val_pairs: 96
@@ -34,6 +35,7 @@ data:
     max_keypoints: 512
     positive_threshold: 3.0
     negative_threshold: 5.0
+    max_orientation_error: 30.0
     min_matches: 16
     pairs_per_scene: 50
     train_pairs: 400
