@@ -10,11 +10,14 @@ SIFT describes a patch in the frame of its detected orientation, and may detect 
 orientations at one spot. A geometric match whose orientations disagree (the orientation of one
 keypoint, carried into the other image, is more than `max_orientation_error` degrees from the
 other's) pairs two descriptors of differently rotated patches: nothing in the descriptors supports
-it, and 16% of the labelled matches of our homography pairs were such pairs. With orientations
-given, those pairs are ignored, and among co-located keypoints the consistent one is the match.
+it, and 16% of the labelled matches of our homography pairs were such pairs. With
+`max_orientation_error` set, those pairs are ignored, and among co-located keypoints the
+consistent one is the match.
 """
 
 from __future__ import annotations
+
+from collections.abc import Callable
 
 import numpy as np
 
@@ -38,7 +41,12 @@ def angle_difference(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     return np.abs((a - b + 180) % 360 - 180)
 
 
-def carried_orientations(kpts: np.ndarray, oris: np.ndarray, project, step: float = 2.0):
+def carried_orientations(
+    kpts: np.ndarray,
+    oris: np.ndarray,
+    project: Callable[[np.ndarray], np.ndarray],
+    step: float = 2.0,
+) -> np.ndarray:
     """Orientations (degrees) of `kpts` seen in the other image: the direction between the
     projections of each keypoint and of a point `step` pixels along its orientation."""
     theta = np.deg2rad(oris)
