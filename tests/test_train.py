@@ -83,6 +83,8 @@ def test_orientation_picks_the_consistent_duplicate_and_vetoes_the_rest():
         kpts0, kpts1, H, (640, 480), (640, 480), 3.0, 5.0, oris0, oris1, 30.0
     )
     assert gt0.tolist() == [1, 0, IGNORE] and gt1.tolist() == [1, 0, IGNORE]
+    with pytest.raises(ValueError, match="oris0 and oris1"):
+        matches_from_homography(kpts0, kpts1, H, (640, 480), (640, 480), 3.0, 5.0, None, None, 30.0)
 
 
 def test_photo_split_shares_no_photo(tmp_path: Path):

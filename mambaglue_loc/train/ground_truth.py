@@ -55,12 +55,15 @@ def carried_orientations(
     return np.rad2deg(np.arctan2(delta[:, 1], delta[:, 0]))
 
 
-def _orientation_error(carried0, oris1, oris0, carried1) -> np.ndarray:
-    """M x N: the larger disagreement of the two directions between carried and detected
-    orientations."""
+def _orientation_error(kpts0, oris0, project0, kpts1, oris1, project1) -> np.ndarray:
+    """M x N: the larger disagreement, over both directions, between a keypoint's orientation
+    carried into the other image (`project0` maps image 0 pixels into image 1, `project1` back)
+    and the orientation detected there."""
+    if oris0 is None or oris1 is None:
+        raise ValueError("max_orientation_error needs the orientations oris0 and oris1")
     return np.maximum(
-        angle_difference(carried0[:, None], oris1[None]),
-        angle_difference(oris0[:, None], carried1[None]),
+        angle_difference(carried_orientations(kpts0, oris0, project0)[:, None], oris1[None]),
+        angle_difference(oris0[:, None], carried_orientations(kpts1, oris1, project1)[None]),
     )
 
 
@@ -125,10 +128,7 @@ def matches_from_homography(
     orientation_error = None
     if max_orientation_error is not None:
         orientation_error = _orientation_error(
-            carried_orientations(kpts0, oris0, lambda p: warp_points(p, H)),
-            oris1,
-            oris0,
-            carried_orientations(kpts1, oris1, lambda p: warp_points(p, H_inv)),
+            kpts0, oris0, lambda p: warp_points(p, H), kpts1, oris1, lambda p: warp_points(p, H_inv)
         )
     return _assign(
         projected0,
@@ -205,12 +205,7 @@ def matches_from_depth(
     )
     orientation_error = None
     if max_orientation_error is not None:
-        orientation_error = _orientation_error(
-            carried_orientations(kpts0, oris0, project0),
-            oris1,
-            oris0,
-            carried_orientations(kpts1, oris1, project1),
-        )
+        orientation_error = _orientation_error(kpts0, oris0, project0, kpts1, oris1, project1)
     return _assign(
         projected0,
         projected1,
