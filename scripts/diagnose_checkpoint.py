@@ -5,9 +5,9 @@
 
 Prints, per layer and filter threshold, the geometric precision at 3 px (symmetric error, as
 the evaluation counts it) and the correct matches per pair (NN-ratio on the same pairs as the
-reference), and the mean matchability of labelled matches against unmatchable points: a model
-that has learned context separates the two and beats its own untrained initialisation on the
-precision-vs-correct curve.
+reference), and the mean matchability of labelled matches against unmatchable points with the
+AUC of its ranking (0.5: no separation): a model that has learned context separates the two
+and beats its own untrained initialisation on the precision-vs-correct curve.
 """
 
 from __future__ import annotations
@@ -37,6 +37,19 @@ def correct_matches(batch: dict, p: int, m0: torch.Tensor) -> tuple[float, int]:
     error = reprojection_error(k0, k1, batch["H_1from0"][p].numpy())
     correct = int((error < CORRECT_PX).sum())
     return correct / len(k0), correct
+
+
+def ranking_auc(positive: np.ndarray, negative: np.ndarray) -> float:
+    """Probability that a random positive scores above a random negative (ties count half)."""
+    scores = np.concatenate([positive, negative])
+    ranks = np.empty(len(scores))
+    ranks[scores.argsort(kind="stable")] = np.arange(1, len(scores) + 1)
+    for value in np.unique(scores):  # average the ranks of ties
+        tied = scores == value
+        if tied.sum() > 1:
+            ranks[tied] = ranks[tied].mean()
+    n_pos, n_neg = len(positive), len(negative)
+    return float((ranks[:n_pos].sum() - n_pos * (n_pos + 1) / 2) / (n_pos * n_neg))
 
 
 def main() -> None:
@@ -79,16 +92,17 @@ def main() -> None:
             last = outputs["log_assignments"][-1]
             sigma = 1 - last[:, :-1, -1].exp()
             gt = batch["gt_matches0"]
-            matchability.append((sigma[gt >= 0].mean().item(), sigma[gt == -1].mean().item()))
+            matchability.append((sigma[gt >= 0], sigma[gt == -1]))
     ref = np.mean(reference, 0)
     print(f"{len(pairs)} validation pairs; nn-ratio: precision {ref[0]:.3f}, correct {ref[1]:.1f}")
     print("layer  threshold  precision  correct")
     for (layer, th), values in stats.items():
         precision, correct = np.mean(values, 0)
         print(f"{layer:5d}  {th:9.2f}  {precision:9.3f}  {correct:7.1f}")
-    positive, unmatchable = np.mean(matchability, 0)
+    positive, unmatchable = (torch.cat(side).numpy() for side in zip(*matchability, strict=True))
     print(
-        f"matchability (last layer): labelled matches {positive:.2f}, unmatchable {unmatchable:.2f}"
+        f"matchability (last layer): labelled matches {positive.mean():.2f}, unmatchable "
+        f"{unmatchable.mean():.2f}, AUC {ranking_auc(positive, unmatchable):.3f}"
     )
 
 

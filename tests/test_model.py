@@ -6,7 +6,7 @@ import pytest
 import torch
 
 from mambaglue_loc.models import LightGlue, MambaGlue
-from mambaglue_loc.models.mambaglue import hilbert_index
+from mambaglue_loc.models.mambaglue import descriptor_pooling, hilbert_index
 from mambaglue_loc.models.scan import linear_recurrence, selective_scan, selective_scan_reference
 from mambaglue_loc.train.trainer import export_weights
 
@@ -160,21 +160,36 @@ def test_gradients_reach_every_parameter():
 
 
 @pytest.mark.parametrize("cls", [MambaGlue, LightGlue])
-def test_untrained_model_is_a_descriptor_nearest_neighbour_matcher(cls):
-    """The initialisation training starts from: the layers pass the descriptors through, so
-    noisy copies of image 0's descriptors, moved and shuffled, are matched back."""
+def test_untrained_model_matches_nearest_neighbours_and_leaves_points_without_partner(cls):
+    """The initialisation training starts from: the layers pass SIFT-like descriptors through
+    and the matchability reads the distance to the soft nearest neighbour, so noisy copies of
+    image 0's descriptors, moved and shuffled, are matched back, and the points of image 0
+    whose copy was replaced by an unrelated descriptor stay unmatched."""
     torch.manual_seed(0)
-    model = cls.untrained(**{**SMALL, "input_dim": 64}, depth_confidence=-1, width_confidence=-1)
-    image0 = make_image(1, 60, seed=1, dim=64)
-    perm = torch.randperm(60)
+    model = cls.untrained("sift", n_layers=2, depth_confidence=-1, width_confidence=-1).eval()
+    image0 = make_image(1, 60, seed=1, dim=128)
+    image0["descriptors"] = image0["descriptors"].abs()  # histograms are non-negative
+    perm = torch.randperm(60)  # image 1's point k comes from image 0's point perm[k] ...
     image1 = {k: v.clone() for k, v in image0.items()}
     image1["keypoints"] = torch.rand(1, 60, 2) * torch.tensor([640.0, 480.0])
-    noisy = image0["descriptors"][:, perm] + 0.05 * torch.randn(1, 60, 64)
-    image1["descriptors"] = torch.nn.functional.normalize(noisy, dim=-1)
+    copies = image0["descriptors"][:, perm] + 0.02 * torch.randn(1, 60, 128)
+    unrelated = make_image(1, 60, seed=2, dim=128)["descriptors"]
+    desc1 = torch.where((perm < 40)[None, :, None], copies, unrelated)  # ... if perm[k] < 40
+    image1["descriptors"] = torch.nn.functional.normalize(desc1.abs(), dim=-1)
     with torch.inference_mode():
-        m0 = model.eval()({"image0": image0, "image1": image1})["matches0"][0]
-    expected = perm.argsort()  # keypoint i of image 0 is keypoint expected[i] of image 1
-    assert (m0 == expected).float().mean() > 0.9
+        m0 = model({"image0": image0, "image1": image1})["matches0"][0]
+    expected, has_partner = perm.argsort(), torch.arange(60) < 40
+    assert (m0[has_partner] == expected[has_partner]).float().mean() > 0.85
+    assert (m0[~has_partner] == -1).all()
+
+
+def test_descriptor_pooling_keeps_sift_bins_and_refuses_a_layout_that_does_not_fit():
+    pooling = descriptor_pooling(128, 32, (4, 4, 8))
+    assert torch.allclose(pooling.T @ pooling, torch.eye(32))
+    # bin 3 of the four top-left cells (rows 0-1, cols 0-1) lands in one pooled value
+    assert set(pooling[:, 3].nonzero().flatten().tolist()) == {3, 11, 35, 43}
+    with pytest.raises(ValueError, match="descriptor_layout"):
+        descriptor_pooling(128, 16, (4, 4, 8))
 
 
 def test_exit_test_stops_early_when_confident_and_never_when_disabled():

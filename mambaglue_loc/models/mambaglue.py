@@ -28,10 +28,14 @@ from .scan import selective_scan, softplus_inverse
 
 logger = logging.getLogger(__name__)
 
+# The untrained matchability: sigmoid(SLOPE x (partner channel - OFFSET)), measured on SIFT
+# homography pairs so that points with a partner start above 1/2 and the others below.
+PARTNER_SLOPE, PARTNER_OFFSET = 6.0, 3.2
+
 WEIGHTS_DIR = Path(__file__).resolve().parents[1] / "weights"
 
 # Per-feature defaults: what a shipped weight set was trained on.
-FEATURES = {"sift": {"input_dim": 128, "add_scale_ori": True}}
+FEATURES = {"sift": {"input_dim": 128, "add_scale_ori": True, "descriptor_layout": (4, 4, 8)}}
 
 # Conf keys that change the parameters; a weights file must agree with the model on them.
 ARCHITECTURE_KEYS = (
@@ -45,6 +49,29 @@ ARCHITECTURE_KEYS = (
     "d_state",
     "conv_kernel",
 )
+
+
+def descriptor_pooling(dim: int, head_dim: int, layout) -> torch.Tensor:
+    """dim x head_dim orthonormal columns that pool a descriptor into one attention head.
+
+    A histogram descriptor of (rows, cols, bins) is pooled over 2 x 2 spatial cells, keeping
+    the bins (SIFT: 32 of 128 values that still match well); without a layout, consecutive
+    channels are summed.
+    """
+    index = torch.arange(dim)
+    if layout is None:
+        group = index * head_dim // dim
+    else:
+        rows, cols, bins = layout
+        if rows * cols * bins != dim or (rows // 2) * (cols // 2) * bins != head_dim:
+            raise ValueError(
+                f"descriptor_layout {tuple(layout)} does not fit descriptor_dim={dim} "
+                f"with {dim // head_dim} heads of {head_dim}"
+            )
+        row, col, b = index // (cols * bins), index // bins % cols, index % bins
+        group = ((row // 2) * (cols // 2) + col // 2) * bins + b
+    pooling = F.one_hot(group, head_dim).float()
+    return pooling / pooling.sum(0).clamp(min=1).sqrt()
 
 
 # ---------------------------------------------------------------------------------------------
@@ -353,6 +380,7 @@ class MambaGlue(nn.Module):
         "depth_confidence": 0.95,  # exit-test ratio alpha; -1 disables early stopping
         "width_confidence": 0.99,  # point pruning; -1 disables
         "filter_threshold": 0.1,  # match probability below which a match is dropped
+        "descriptor_layout": None,  # (rows, cols, bins) of a histogram descriptor (SIFT: 4, 4, 8)
         "weights": None,  # a shipped weight name (e.g. "mambaglue_sift"), a path, or None
     }
     required_data_keys = ["image0", "image1"]
@@ -410,24 +438,64 @@ class MambaGlue(nn.Module):
 
     @torch.no_grad()
     def _start_as_descriptor_matcher(self, similarity_scale: float = 50.0) -> None:
-        """Initialise so that the untrained model is a dual-softmax nearest-neighbour matcher.
+        """Initialise so that the untrained model is a dual-softmax nearest-neighbour matcher
+        whose matchability already tells the points that have a partner in the other image.
 
         The last linear of every update MLP starts at zero (each layer is the identity, as in
         zero-init residual networks) and each assignment projection is a scaled identity, so
         the log assignment starts as `similarity_scale` x the descriptors' cosine similarity.
         Training then learns the context on top of a working matcher instead of first having
-        to recover the descriptors from random updates: with our CPU budget this is the
-        difference between a matcher below and above the ratio test.
+        to recover the descriptors from random updates. The first cross-attention writes the
+        partner distance into the last state channel (`_start_partner_lookup`), which the
+        matchability heads read and the similarity skips.
         """
         for layer in self.layers:
             for ffn in (layer.mixer.ffn, layer.cross.ffn):
                 nn.init.zeros_(ffn[-1].weight)
                 nn.init.zeros_(ffn[-1].bias)
         dim = self.conf["descriptor_dim"]
+        partner = dim - 1
         gain = (similarity_scale * dim**0.5) ** 0.5  # undoes the 1/d**0.25 of each side
         for assignment in self.log_assignment:
             assignment.final_proj.weight.copy_(torch.eye(dim) * gain)
+            assignment.final_proj.weight[partner, partner] = 0.0
             nn.init.zeros_(assignment.final_proj.bias)
+            assignment.matchability.weight.zero_()
+            assignment.matchability.weight[0, partner] = PARTNER_SLOPE
+            assignment.matchability.bias.fill_(-PARTNER_SLOPE * PARTNER_OFFSET)
+        self._start_partner_lookup(self.layers[0].cross, partner)
+
+    @torch.no_grad()
+    def _start_partner_lookup(
+        self, cross: CrossAttention, partner: int, sharpness: float = 300.0, gain: float = 4.0
+    ) -> None:
+        """Start a cross-attention as a soft nearest-neighbour lookup that writes, into state
+        channel `partner`, gain / sqrt(1 + (|x - m| / c)^2) with m what x attended to.
+
+        Why: from the plain descriptor matcher, training never taught the states whether a
+        point has a partner (the trained matchability ranked matchable points at AUC 0.56,
+        `scripts/diagnose_checkpoint.py`), while this distance ranks them at 0.85. Every head
+        attends by the same pooled descriptor (`descriptor_pooling`, `sharpness` x its dot
+        product) and reads its own slice of the values, so the message is the attended
+        descriptor. The MLP's hidden units are +-(x - m) over the other channels and a constant
+        pair +-c; after its LayerNorm the +c unit reads c sqrt(d) / sqrt(|x - m|^2 + c^2).
+        """
+        dim, heads = self.conf["descriptor_dim"], self.conf["num_heads"]
+        pooling = descriptor_pooling(dim, dim // heads, self.conf["descriptor_layout"])
+        cross.to_qk.weight.copy_(torch.cat([pooling.T] * heads) * (sharpness / cross.scale) ** 0.5)
+        for linear in (cross.to_v, cross.to_out):
+            linear.weight.copy_(torch.eye(dim))
+        for linear in (cross.to_qk, cross.to_v, cross.to_out):
+            nn.init.zeros_(linear.bias)
+        first, last, c = cross.ffn[0], cross.ffn[-1], 0.5
+        others = [k for k in range(dim) if k != partner]
+        first.weight.zero_()
+        first.bias.zero_()
+        for unit, k in enumerate(others):
+            first.weight[unit, k], first.weight[unit, dim + k] = 1.0, -1.0
+            first.weight[len(others) + unit, k], first.weight[len(others) + unit, dim + k] = -1, 1
+        first.bias[-2:] = torch.tensor([c, -c])
+        last.weight[partner, -2] = gain / dim**0.5
 
     @classmethod
     def untrained(cls, features: str | None = None, **conf) -> MambaGlue:
