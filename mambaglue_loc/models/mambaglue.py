@@ -481,7 +481,9 @@ class MambaGlue(nn.Module):
         pair +-c; after its LayerNorm the +c unit reads c sqrt(d) / sqrt(|x - m|^2 + c^2).
         """
         dim, heads = self.conf["descriptor_dim"], self.conf["num_heads"]
-        pooling = descriptor_pooling(dim, dim // heads, self.conf["descriptor_layout"])
+        # The layout describes the states only when they are the descriptors themselves.
+        layout = self.conf["descriptor_layout"] if self.conf["input_dim"] == dim else None
+        pooling = descriptor_pooling(dim, dim // heads, layout)
         cross.to_qk.weight.copy_(torch.cat([pooling.T] * heads) * (sharpness / cross.scale) ** 0.5)
         for linear in (cross.to_v, cross.to_out):
             linear.weight.copy_(torch.eye(dim))
