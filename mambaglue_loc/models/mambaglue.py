@@ -473,8 +473,8 @@ class MambaGlue(nn.Module):
         channel `partner`, gain / sqrt(1 + (|x - m| / c)^2) with m what x attended to.
 
         Why: from the plain descriptor matcher, training never taught the states whether a
-        point has a partner (the trained matchability ranked matchable points at AUC 0.56,
-        `scripts/diagnose_checkpoint.py`), while this distance ranks them at 0.85. Every head
+        point has a partner (the trained matchability ranked matchable points at AUC 0.555,
+        `scripts/diagnose_checkpoint.py`), while this distance ranks them at 0.846. Every head
         attends by the same pooled descriptor (`descriptor_pooling`, `sharpness` x its dot
         product) and reads its own slice of the values, so the message is the attended
         descriptor. The MLP's hidden units are +-(x - m) over the other channels and a constant
