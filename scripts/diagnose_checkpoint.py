@@ -42,12 +42,8 @@ def correct_matches(batch: dict, p: int, m0: torch.Tensor) -> tuple[float, int]:
 def ranking_auc(positive: np.ndarray, negative: np.ndarray) -> float:
     """Probability that a random positive scores above a random negative (ties count half)."""
     scores = np.concatenate([positive, negative])
-    ranks = np.empty(len(scores))
-    ranks[scores.argsort(kind="stable")] = np.arange(1, len(scores) + 1)
-    for value in np.unique(scores):  # average the ranks of ties
-        tied = scores == value
-        if tied.sum() > 1:
-            ranks[tied] = ranks[tied].mean()
+    _, inverse, counts = np.unique(scores, return_inverse=True, return_counts=True)
+    ranks = (np.cumsum(counts) - (counts - 1) / 2)[inverse]  # 1-based, ties share their mean
     n_pos, n_neg = len(positive), len(negative)
     return float((ranks[:n_pos].sum() - n_pos * (n_pos + 1) / 2) / (n_pos * n_neg))
 

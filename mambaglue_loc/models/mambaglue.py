@@ -490,12 +490,12 @@ class MambaGlue(nn.Module):
         for linear in (cross.to_qk, cross.to_v, cross.to_out):
             nn.init.zeros_(linear.bias)
         first, last, c = cross.ffn[0], cross.ffn[-1], 0.5
-        others = [k for k in range(dim) if k != partner]
+        others = torch.tensor([k for k in range(dim) if k != partner])
+        plus, minus = torch.arange(dim - 1), torch.arange(dim - 1, 2 * dim - 2)  # hidden units
         first.weight.zero_()
         first.bias.zero_()
-        for unit, k in enumerate(others):
-            first.weight[unit, k], first.weight[unit, dim + k] = 1.0, -1.0
-            first.weight[len(others) + unit, k], first.weight[len(others) + unit, dim + k] = -1, 1
+        first.weight[plus, others], first.weight[plus, dim + others] = 1.0, -1.0
+        first.weight[minus, others], first.weight[minus, dim + others] = -1.0, 1.0
         first.bias[-2:] = torch.tensor([c, -c])
         last.weight[partner, -2] = gain / dim**0.5
 
