@@ -49,17 +49,20 @@ def tiny_conf(tmp_path: Path, steps: int = 12) -> dict:
         "model.num_heads=2",
         "model.n_layers=2",
         f"stages.0.steps={steps}",
+        "stages.0.train_pairs=4",
         "stages.0.warmup=0",
         "stages.0.lr=0.003",
         "stages.1.data=homography",
         "stages.1.steps=2",
+        "stages.2.train_pairs=4",
         "stages.2.steps=3",
         "validate_every=100",
         "checkpoint_every=4",
         "log_every=1",
         "precision=fp32",
     ]
-    return load_conf(CONFIG_DIR / "train" / "mambaglue_sift.yaml", overrides)
+    conf = load_conf(CONFIG_DIR / "train" / "mambaglue_sift.yaml", overrides)
+    return conf | {"stages": conf["stages"][:3]}  # matching, scenes (here homography), confidence
 
 
 def test_homography_ground_truth_labels():
@@ -129,3 +132,7 @@ def test_tiny_training_lowers_the_loss_and_resumes(tmp_path: Path):
     a = torch.load(uninterrupted / "checkpoint.pth", weights_only=False)["model"]
     b = torch.load(resumed / "checkpoint.pth", weights_only=False)["model"]
     assert all(torch.allclose(a[k], b[k], atol=1e-5) for k in a)  # same as uninterrupted
+
+    too_many = conf | {"stages": [conf["stages"][0] | {"train_pairs": 5}]}
+    with pytest.raises(ValueError, match="asks for 5 training pairs; the homography cache holds 4"):
+        train(too_many, tmp_path / "too_many")

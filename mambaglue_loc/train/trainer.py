@@ -312,12 +312,18 @@ def train(
         optimizer_state = None
         loss_fn = LOSSES[stage["loss"]]
         dataset = pairs(stage["data"], "train")
+        size = stage.get("train_pairs", len(dataset))  # a stage may use only the first pairs
+        if size > len(dataset):
+            raise ValueError(
+                f"Stage {stage['name']} asks for {size} training pairs; the {stage['data']} "
+                f"cache holds {len(dataset)} (data.{stage['data']}.train_pairs)"
+            )
         model.train()
         while step < stage_end:
             local = step - stage_start
             for group in optimizer.param_groups:
                 group["lr"] = learning_rate(stage, local)
-            indices = batch_indices(conf["seed"], local, stage["batch_size"], len(dataset))
+            indices = batch_indices(conf["seed"], local, stage["batch_size"], size)
             batch = to_device(collate([dataset[i] for i in indices]), device)
             started = time.perf_counter()
             with autocast(device, conf["precision"]):
