@@ -24,7 +24,7 @@ data:
     negative_threshold: 5.0
     max_orientation_error: 30.0  # degrees; orientation-inconsistent matches are ignored
     min_matches: 16
-    train_pairs: 2000
+    train_pairs: 10000
     val_pairs: 96
   scenes:
     scene_seeds: [101, 102, 103, 104, 105, 106, 107, 108]
@@ -44,6 +44,7 @@ stages:
   - name: matching
     loss: matching
     data: homography
+    train_pairs: 2000  # the first 2,000 pairs; the stages after it see all of them
     steps: 1800
     batch_size: 4
     lr: 3.0e-4
@@ -56,6 +57,30 @@ stages:
     lr: 1.0e-4
     warmup: 0
   - name: confidence
+    loss: confidence
+    data: homography
+    train_pairs: 2000
+    steps: 150
+    batch_size: 4
+    lr: 1.0e-3
+    warmup: 0
+  # The first three stages are the previous weights' whole run; these three continue it on
+  # 10,000 distinct homography pairs (the 2,000 were being memorised: docs/model_card.md).
+  - name: matching_10k
+    loss: matching
+    data: homography
+    steps: 2100
+    batch_size: 4
+    lr: 2.0e-4
+    warmup: 50
+  - name: scenes_2
+    loss: matching
+    data: scenes
+    steps: 150
+    batch_size: 4
+    lr: 1.0e-4
+    warmup: 0
+  - name: confidence_2
     loss: confidence
     data: homography
     steps: 150
