@@ -1,11 +1,14 @@
 """Reading and writing the files of formats.md: features and matches HDF5 files, text lists.
 
-Interrupt safety of the HDF5 files: every item (an image's features, a pair's matches) is first
-written into a scratch group `TMP_GROUP` at the root of the file, then moved to its final path
-with one link operation, and the file is flushed. A kill mid-item therefore leaves at most the
-scratch group behind, never a half-written image or pair group; the next writer deletes it and
-every reader here ignores it. The final layout is exactly that of formats.md, readable by plain
-h5py and by hloc. Text outputs are written to a temporary file and moved with `os.replace`.
+Interrupt safety of the HDF5 files: a writer works on `NAME.partial` next to the output (a copy
+of the output when it appends) and moves it onto the output with `os.replace` when it closes, so
+the output is always a file some writer closed cleanly: HDF5 itself is not crash-safe, and a
+kill during a flush can leave its metadata unreadable. Every item (an image's features, a
+pair's matches) is written into a scratch group `TMP_GROUP`, moved to its final path with one
+link operation, and flushed; the next writer resumes from a readable `.partial` (deleting the
+scratch group) and discards one a kill left unreadable. The final layout is exactly that of
+formats.md, readable by plain h5py and by hloc. Text outputs are written to a temporary file and
+moved with `os.replace`.
 """
 
 from __future__ import annotations
@@ -13,6 +16,7 @@ from __future__ import annotations
 import contextlib
 import logging
 import os
+import shutil
 import tempfile
 from collections.abc import Iterable, Iterator
 from pathlib import Path
@@ -173,11 +177,30 @@ class H5Writer:
     def __init__(self, path: str | Path, overwrite_file: bool = False):
         self.path = Path(path)
         self.path.parent.mkdir(parents=True, exist_ok=True)
-        self.fd = open_h5(self.path, "w" if overwrite_file else "a")
+        self.partial = self.path.with_name(self.path.name + ".partial")
+        if not overwrite_file:
+            self._prepare_partial()
+        self.fd = open_h5(self.partial, "w" if overwrite_file else "a")
         if TMP_GROUP in self.fd:
             logger.info("Removing an item left incomplete by an interrupted run in %s", path)
             del self.fd[TMP_GROUP]
             self.fd.flush()
+
+    def _prepare_partial(self) -> None:
+        """Resume from the `.partial` of an interrupted run if it reads; else start from the
+        output (checked, so a corrupt one is named) or from nothing."""
+        if self.partial.exists():
+            try:
+                with h5py.File(self.partial, "r") as fd:
+                    count = len(item_names(fd))
+                logger.info("Resuming %d items from the interrupted %s", count, self.partial)
+                return
+            except (OSError, RuntimeError, KeyError, ValueError) as e:
+                logger.warning("Discarding %s, left unreadable by a kill (%s)", self.partial, e)
+                self.partial.unlink()
+        if self.path.exists():
+            open_h5(self.path).close()
+            shutil.copyfile(self.path, self.partial)
 
     def __contains__(self, name: str) -> bool:
         return name in self.fd
@@ -200,7 +223,9 @@ class H5Writer:
         self.fd.flush()
 
     def close(self) -> None:
+        """Close the file and publish it as the output."""
         self.fd.close()
+        os.replace(self.partial, self.path)
 
     def __enter__(self) -> H5Writer:
         return self

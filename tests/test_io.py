@@ -1,5 +1,6 @@
 """io.py: the HDF5 and text files of formats.md, read back with plain h5py."""
 
+import logging
 import os
 import signal
 import subprocess
@@ -142,7 +143,7 @@ def test_incomplete_item_is_ignored_then_removed(tmp_path):
 
 
 KILLED_WRITER = """
-import sys, numpy as np
+import sys, time, numpy as np
 from mambaglue_loc import io
 with io.H5Writer(sys.argv[1]) as w:
     for i in range(100000):
@@ -150,29 +151,58 @@ with io.H5Writer(sys.argv[1]) as w:
         w.write(f"db/{i:05d}.jpg", {"keypoints": np.zeros((1000, 2), np.float16), "descriptors": d})
         if i == 5:
             print("ready", flush=True)
+            if sys.argv[2] == "pause":
+                time.sleep(600)
 """
 
 
-def test_file_survives_a_kill_mid_run(tmp_path):
-    path = tmp_path / "feats.h5"
+def start_and_kill(path: Path, mode: str, delay: float) -> None:
+    """Run a writer of many items into `path`, SIGKILL it `delay` s after its 6th item."""
     env = {**os.environ, "PYTHONPATH": str(REPO), "OMP_NUM_THREADS": "1"}
     proc = subprocess.Popen(
-        [sys.executable, "-c", KILLED_WRITER, str(path)], stdout=subprocess.PIPE, env=env
+        [sys.executable, "-c", KILLED_WRITER, str(path), mode], stdout=subprocess.PIPE, env=env
     )
     assert proc.stdout.readline().strip() == b"ready"
-    time.sleep(0.3)
+    time.sleep(delay)
     proc.send_signal(signal.SIGKILL)
     proc.wait()
-    names = io.list_images(path)
-    assert len(names) >= 6
-    with h5py.File(path, "r") as f:
-        for name in names:
-            i = int(Path(name).stem)
-            assert f[name]["descriptors"].shape == (128, 1000)
-            assert f[name]["descriptors"][0, 0] == i % 7
-    with io.H5Writer(path) as writer:  # a rerun can append
+
+
+def test_kill_between_items_resumes_from_the_partial_file(tmp_path):
+    path = tmp_path / "feats.h5"
+    start_and_kill(path, "pause", 0.2)
+    assert not path.exists()  # nothing published yet: a reader never sees a file mid-run
+    with io.H5Writer(path) as writer:
+        for i in range(6):
+            assert f"db/{i:05d}.jpg" in writer
+            assert writer.fd[f"db/{i:05d}.jpg"]["descriptors"][0, 0] == i % 7
         writer.write("db/next.jpg", {"keypoints": np.zeros((1, 2))})
-    assert "db/next.jpg" in io.list_images(path)
+    assert len(io.list_images(path)) == 7 and not writer.partial.exists()
+
+
+def test_kill_mid_write_never_corrupts_the_output(tmp_path):
+    path = tmp_path / "feats.h5"
+    with io.H5Writer(path) as writer:
+        writer.write("db/first.jpg", {"keypoints": np.zeros((1, 2))})
+    for delay in (0.1, 0.25, 0.4):  # kills land at different moments of writes and flushes
+        start_and_kill(path, "run", delay)
+        assert "db/first.jpg" in io.list_images(path)  # the last closed file, readable
+        with io.H5Writer(path) as writer:  # resumes, or discards an unreadable partial
+            writer.write(f"db/after-{delay}.jpg", {"keypoints": np.zeros((1, 2))})
+        names = io.list_images(path)
+        assert "db/first.jpg" in names and f"db/after-{delay}.jpg" in names
+
+
+def test_unreadable_partial_is_discarded_for_the_last_closed_output(tmp_path, caplog):
+    path = tmp_path / "feats.h5"
+    with io.H5Writer(path) as writer:
+        writer.write("db/first.jpg", {"keypoints": np.zeros((1, 2))})
+    partial = tmp_path / "feats.h5.partial"
+    partial.write_bytes(b"what a kill mid-flush can leave" * 100)
+    with caplog.at_level(logging.WARNING), io.H5Writer(path) as writer:
+        assert "db/first.jpg" in writer
+    assert "Discarding" in caplog.text and "feats.h5.partial" in caplog.text
+    assert io.list_images(path) == ["db/first.jpg"] and not partial.exists()
 
 
 def test_matches_layout_reversed_and_old_keys(tmp_path):
