@@ -1,14 +1,14 @@
 """Reading and writing the files of formats.md: features and matches HDF5 files, text lists.
 
 Interrupt safety of the HDF5 files: a writer works on `NAME.partial` next to the output (a copy
-of the output when it appends) and moves it onto the output with `os.replace` when it closes, so
-the output is always a file some writer closed cleanly: HDF5 itself is not crash-safe, and a
-kill during a flush can leave its metadata unreadable. Every item (an image's features, a
-pair's matches) is written into a scratch group `TMP_GROUP`, moved to its final path with one
-link operation, and flushed; the next writer resumes from a readable `.partial` (deleting the
-scratch group) and discards one a kill left unreadable. The final layout is exactly that of
-formats.md, readable by plain h5py and by hloc. Text outputs are written to a temporary file and
-moved with `os.replace`.
+of the output, made at its first change) and moves it onto the output with `os.replace` when it
+closes, so the output is always a file some writer closed cleanly: HDF5 itself is not
+crash-safe, and a kill during a flush can leave its metadata unreadable. Every item (an image's
+features, a pair's matches) is written into a scratch group `TMP_GROUP`, moved to its final path
+with one link operation, and flushed; the next writer resumes from a readable `.partial`
+(deleting the scratch group) and discards one a kill left unreadable. The final layout is
+exactly that of formats.md, readable by plain h5py and by hloc. Text outputs are written to a
+temporary file and moved with `os.replace`.
 """
 
 from __future__ import annotations
@@ -178,29 +178,39 @@ class H5Writer:
         self.path = Path(path)
         self.path.parent.mkdir(parents=True, exist_ok=True)
         self.partial = self.path.with_name(self.path.name + ".partial")
-        if not overwrite_file:
-            self._prepare_partial()
-        self.fd = open_h5(self.partial, "w" if overwrite_file else "a")
+        if overwrite_file or not self._resumable_partial():
+            self.partial.unlink(missing_ok=True)
+            if self.path.exists() and not overwrite_file:
+                # Read the output in place until the first write: a rerun with nothing to do
+                # never copies it.
+                self.fd = open_h5(self.path)
+                return
+        self._open_partial("w" if overwrite_file else "a")
+
+    def _resumable_partial(self) -> bool:
+        """Whether an interrupted run left a `.partial` that reads (one a kill made unreadable
+        is discarded with a warning)."""
+        if not self.partial.exists():
+            return False
+        try:
+            with h5py.File(self.partial, "r") as fd:
+                count = len(item_names(fd))
+        except (OSError, RuntimeError, KeyError, ValueError) as e:
+            logger.warning("Discarding %s, left unreadable by a kill (%s)", self.partial, e)
+            return False
+        logger.info("Resuming %d items from the interrupted %s", count, self.partial)
+        return True
+
+    def _open_partial(self, mode: str) -> None:
+        self.fd = open_h5(self.partial, mode)
         if TMP_GROUP in self.fd:
-            logger.info("Removing an item left incomplete by an interrupted run in %s", path)
+            logger.info("Removing an item left incomplete by an interrupted run in %s", self.path)
             del self.fd[TMP_GROUP]
             self.fd.flush()
 
-    def _prepare_partial(self) -> None:
-        """Resume from the `.partial` of an interrupted run if it reads; else start from the
-        output (checked, so a corrupt one is named) or from nothing."""
-        if self.partial.exists():
-            try:
-                with h5py.File(self.partial, "r") as fd:
-                    count = len(item_names(fd))
-                logger.info("Resuming %d items from the interrupted %s", count, self.partial)
-                return
-            except (OSError, RuntimeError, KeyError, ValueError) as e:
-                logger.warning("Discarding %s, left unreadable by a kill (%s)", self.partial, e)
-                self.partial.unlink()
-        if self.path.exists():
-            open_h5(self.path).close()
-            shutil.copyfile(self.path, self.partial)
+    @property
+    def _writing(self) -> bool:
+        return Path(self.fd.filename) == self.partial
 
     def __contains__(self, name: str) -> bool:
         return name in self.fd
@@ -212,6 +222,7 @@ class H5Writer:
         attrs: dict[str, dict[str, object]] | None = None,
     ) -> None:
         """Write the group `name` with these datasets (and dataset attributes), replacing it."""
+        self._start_writing()
         group = self.fd.create_group(TMP_GROUP)
         for key, value in datasets.items():
             dset = group.create_dataset(key, data=value)
@@ -222,10 +233,25 @@ class H5Writer:
         self.fd.move(TMP_GROUP, name)
         self.fd.flush()
 
+    def delete(self, name: str) -> None:
+        """Remove the item (or group) `name`."""
+        self._start_writing()
+        del self.fd[name]
+        self.fd.flush()
+
+    def _start_writing(self) -> None:
+        """On the first change of an append, move from reading the output to its copy."""
+        if not self._writing:
+            self.fd.close()
+            shutil.copyfile(self.path, self.partial)
+            self._open_partial("a")
+
     def close(self) -> None:
-        """Close the file and publish it as the output."""
+        """Close the file and publish what was written as the output."""
+        writing = self._writing
         self.fd.close()
-        os.replace(self.partial, self.path)
+        if writing:
+            os.replace(self.partial, self.path)
 
     def __enter__(self) -> H5Writer:
         return self

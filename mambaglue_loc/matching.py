@@ -16,7 +16,6 @@ import threading
 from collections.abc import Iterator, Sequence
 from pathlib import Path
 
-import h5py
 import numpy as np
 from tqdm import tqdm
 
@@ -171,7 +170,7 @@ def match_features(
                     + (" ..." if len(missing) > 5 else "")
                 )
         with io.H5Writer(matches) as writer:
-            todo = _pairs_to_do(writer.fd, pair_list, overwrite)
+            todo = _pairs_to_do(writer, pair_list, overwrite)
             if not todo:
                 logger.info("All %d pairs already in %s.", len(pair_list), matches)
                 return matches
@@ -198,14 +197,14 @@ def match_features(
 
 
 def _pairs_to_do(
-    fd: h5py.File, pairs: list[tuple[str, str]], overwrite: bool
+    writer: io.H5Writer, pairs: list[tuple[str, str]], overwrite: bool
 ) -> list[tuple[str, str]]:
     """Pairs not in the file yet; with `overwrite`, all pairs, their old groups removed."""
     if not overwrite:
-        return [p for p in pairs if not io.has_pair(fd, *p)]
+        return [p for p in pairs if not io.has_pair(writer.fd, *p)]
     for pair in pairs:
-        while io.has_pair(fd, *pair):
-            del fd[io.find_pair(fd, *pair)[0]]
+        while io.has_pair(writer.fd, *pair):
+            writer.delete(io.find_pair(writer.fd, *pair)[0])
     return pairs
 
 

@@ -205,6 +205,21 @@ def test_unreadable_partial_is_discarded_for_the_last_closed_output(tmp_path, ca
     assert io.list_images(path) == ["db/first.jpg"] and not partial.exists()
 
 
+def test_writer_copies_the_output_only_when_it_changes_it(tmp_path):
+    path = tmp_path / "feats.h5"
+    with io.H5Writer(path) as writer:
+        writer.write("db/first.jpg", {"keypoints": np.zeros((1, 2))})
+    before = path.stat()
+    with io.H5Writer(path) as writer:  # a rerun with nothing to do
+        assert "db/first.jpg" in writer and not writer.partial.exists()
+    after = path.stat()
+    assert (after.st_ino, after.st_mtime_ns) == (before.st_ino, before.st_mtime_ns)
+    with io.H5Writer(path) as writer:  # an append works on a copy until it closes
+        writer.delete("db/first.jpg")
+        assert writer.partial.exists() and io.list_images(path) == ["db/first.jpg"]
+    assert io.list_images(path) == [] and not writer.partial.exists()
+
+
 def test_matches_layout_reversed_and_old_keys(tmp_path):
     path = tmp_path / "matches.h5"
     matches0 = np.array([2, -1, 0, 1])
