@@ -178,14 +178,14 @@ class H5Writer:
         self.path = Path(path)
         self.path.parent.mkdir(parents=True, exist_ok=True)
         self.partial = self.path.with_name(self.path.name + ".partial")
-        if overwrite_file or not self._resumable_partial():
-            self.partial.unlink(missing_ok=True)
-            if self.path.exists() and not overwrite_file:
-                # Read the output in place until the first write: a rerun with nothing to do
-                # never copies it.
-                self.fd = open_h5(self.path)
-                return
-        self._open_partial("w" if overwrite_file else "a")
+        if not overwrite_file and self._resumable_partial():
+            self._open_partial("a")
+            return
+        self.partial.unlink(missing_ok=True)
+        if overwrite_file or not self.path.exists():
+            self._open_partial("w")
+        else:  # read the output in place until the first change: a no-op rerun never copies it
+            self.fd = open_h5(self.path)
 
     def _resumable_partial(self) -> bool:
         """Whether an interrupted run left a `.partial` that reads (one a kill made unreadable
