@@ -54,6 +54,35 @@ def test_pair_metrics_with_planted_wrong_matches():
     assert (none["matches"], none["precision"], none["robust_error"]) == (0, 0.0, math.inf)
 
 
+def test_exit_test_cost_paired_bootstrap():
+    rng = np.random.default_rng(0)
+    full = [
+        {"precision": p, "robust_error": e}
+        for p, e in zip(rng.random(60), rng.random(60) * 8, strict=True)
+    ]
+    same = ev.exit_test_cost(full, full, samples=200)
+    for name in ("precision", "robust_auc@5px"):
+        assert same[name] == {"delta": 0.0, "interval": [0.0, 0.0]}
+    # exit worse on every pair: 10 points of precision less, each corner error 1 px larger
+    worse = [
+        {"precision": r["precision"] - 0.1, "robust_error": r["robust_error"] + 1} for r in full
+    ]
+    cost = ev.exit_test_cost(worse, full, samples=200)
+    assert cost["precision"]["delta"] == pytest.approx(-10.0)
+    auc = cost["robust_auc@5px"]
+    assert auc["interval"][0] <= auc["delta"] <= auc["interval"][1] < 0
+    expected = [
+        ev.error_auc([r["robust_error"] for r in rows], (5.0,))[0] for rows in (worse, full)
+    ]
+    assert auc["delta"] == pytest.approx(100 * (expected[0] - expected[1]))
+    # a noisy difference that favours neither: the interval straddles zero
+    noisy = [{**r, "robust_error": r["robust_error"] + rng.normal(0, 2)} for r in full]
+    low, high = ev.exit_test_cost(noisy, full, samples=200)["robust_auc@5px"]["interval"]
+    assert low < 0 < high
+    with pytest.raises(ValueError, match="same"):
+        ev.exit_test_cost(full[:10], full)
+
+
 def test_write_section_replaces_only_the_marked_part(tmp_path):
     path = tmp_path / "homography.md"
     ev.write_section(path, "first table")
@@ -122,6 +151,7 @@ def test_command_end_to_end(tmp_path, monkeypatch):
     assert ev.main(argv) == output
     text = output.read_text()
     assert "UNTRAINED" in text and "| mambaglue (full depth) |" in text
+    assert "**Exit test against full depth**" in text and "| mambaglue | night |" in text
     assert "**day**" in text and "**night**" in text and "| nn-ratio |" in text
     report = json.loads(output.with_suffix(".json").read_text())
     assert report["num_pairs"] == 2 and report["photos"]["val_photos"] == 3
@@ -132,6 +162,9 @@ def test_command_end_to_end(tmp_path, monkeypatch):
         assert rows["nn-ratio"]["layers"] is None and rows["nn-ratio"]["matches"] > 0
         assert 1 <= rows["mambaglue (full depth)"]["layers"] <= rows["mambaglue"]["n_layers"]
         assert 0 <= rows["nn-ratio"]["precision"] <= 100
+        cost = report["exit_test"][condition]["mambaglue"]["robust_auc@5px"]
+        assert cost["interval"][0] <= cost["delta"] <= cost["interval"][1]
+        assert list(report["exit_test"][condition]) == ["mambaglue"]
     caches = sorted((tmp_path / "cache").glob("homography-eval-*.h5"))
     assert [p.name.split("-")[2] for p in caches] == ["day", "night"]
     with h5py.File(caches[0], "r") as f:  # plain h5py reads the cache

@@ -1,5 +1,6 @@
 """Training: ground truth labels, a tiny run that lowers the loss, checkpoints and resume."""
 
+import math
 from pathlib import Path
 
 import cv2
@@ -11,6 +12,7 @@ from mambaglue_loc.models import MambaGlue
 from mambaglue_loc.presets import CONFIG_DIR
 from mambaglue_loc.train.data import CachedPairs, cache_paths, discover_photos
 from mambaglue_loc.train.ground_truth import IGNORE, UNMATCHABLE, matches_from_homography
+from mambaglue_loc.train.losses import confidence_loss, ranking_auc
 from mambaglue_loc.train.trainer import load_conf, train
 
 
@@ -54,15 +56,15 @@ def tiny_conf(tmp_path: Path, steps: int = 12) -> dict:
         "stages.0.lr=0.003",
         "stages.1.data=homography",
         "stages.1.steps=2",
-        "stages.2.train_pairs=4",
-        "stages.2.steps=3",
+        "stages.5.steps=3",
         "validate_every=100",
         "checkpoint_every=4",
         "log_every=1",
         "precision=fp32",
     ]
     conf = load_conf(CONFIG_DIR / "train" / "mambaglue_sift.yaml", overrides)
-    return conf | {"stages": conf["stages"][:3]}  # matching, scenes (here homography), confidence
+    # matching, scenes (here homography), and the weighted confidence stage
+    return conf | {"stages": [*conf["stages"][:2], conf["stages"][5]]}
 
 
 def test_homography_ground_truth_labels():
@@ -100,6 +102,35 @@ def test_photo_split_shares_no_photo(tmp_path: Path):
         discover_photos([tmp_path / "empty"], "train", 34)
 
 
+def test_confidence_metrics_tell_a_constant_head_from_a_ranking_one():
+    assert ranking_auc(torch.tensor([0.1, 0.4, 0.8, 0.9]), torch.tensor([0, 0, 1, 1])) == 1.0
+    assert ranking_auc(torch.tensor([0.2, 0.1, 0.5]), torch.tensor([0, 1, 1])) == 0.5
+    assert ranking_auc(torch.full((5,), 0.7), torch.tensor([0, 1, 1, 0, 1])) == 0.5
+    assert torch.isnan(ranking_auc(torch.tensor([0.3, 0.7]), torch.tensor([1, 1])))
+    # 1 pair, 4 x 3 points, 2 layers; at layer 1 points 0 and 1 of image 0 match differently
+    final = torch.full((1, 5, 4), -10.0)
+    final[0, [0, 1, 2, 3], [0, 1, 2, 3]] = 0.0  # 0-0, 1-1, 2-2, 3 unmatched (dustbin)
+    early = final.clone()
+    early[0, 0, [0, 3]] = early[0, 0, [3, 0]]  # 0 unmatched at layer 1
+    early[0, 1, [1, 2]] = early[0, 1, [2, 1]]  # 1 matched to 2 at layer 1
+    batch = {f"image{i}": {"mask": torch.ones(1, n, dtype=torch.bool)} for i, n in ((0, 4), (1, 3))}
+    for logits, auc in (([0.0, 0.0, 0.0, 0.0], 0.5), ([-3.0, -2.0, 2.0, 3.0], 1.0)):
+        outputs = {
+            "log_assignments": [early, final],
+            "confidence_logits0": [torch.tensor([logits])],
+            "confidence_logits1": [torch.zeros(1, 3)],
+        }
+        _, metrics = confidence_loss(outputs, batch)
+        assert metrics["confidence_final_share"] == pytest.approx(0.5)
+        assert metrics["confidence_auc"] == pytest.approx(auc)
+    # logits 0: every term is log 2. Image 0 has 2 of 4 points changing, image 1 2 of 3 (its
+    # columns 1 and 2 lose their rows); weighting changing points 3x: (2 + 7/3) / 2 * log 2
+    outputs["confidence_logits0"] = [torch.zeros(1, 4)]
+    assert confidence_loss(outputs, batch)[0] == pytest.approx(math.log(2))
+    weighted = confidence_loss(outputs, batch, change_weight=3.0)[0]
+    assert weighted == pytest.approx(13 / 6 * math.log(2))
+
+
 def test_tiny_training_lowers_the_loss_and_resumes(tmp_path: Path):
     torch.set_num_threads(1)
     conf = tiny_conf(tmp_path, steps=12)
@@ -110,6 +141,8 @@ def test_tiny_training_lowers_the_loss_and_resumes(tmp_path: Path):
               if ",matching,train,loss," in r]  # fmt: skip
     # 4 training pairs in one batch: the same batch every step, the loss must drop
     assert len(losses) == 12 and np.mean(losses[-3:]) < 0.95 * np.mean(losses[:3])
+    assert conf["stages"][2]["loss_options"]["change_weight"] > 1
+    assert sum(",confidence_2,train,confidence_auc," in r for r in rows) == 3
     loaded = MambaGlue(input_dim=128, descriptor_dim=32, num_heads=2, n_layers=2,
                        weights=str(weights))  # fmt: skip
     pair = CachedPairs(cache_paths(conf, "homography", "val"), 64)[0]

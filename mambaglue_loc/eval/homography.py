@@ -53,6 +53,8 @@ SEED_OFFSET = 20_000  # training pairs use conf seed, validation pairs seed + 10
 CORRECT_PX = 3.0
 AUC_PX = (1.0, 3.0, 5.0)
 FULL_DEPTH = {"depth_confidence": -1, "width_confidence": -1}
+FULL_DEPTH_SUFFIX = " (full depth)"
+BOOTSTRAP_SAMPLES = 2000
 MARKERS = ("<!-- homography-results:start -->", "<!-- homography-results:end -->")
 FEATURE_KEYS = ("keypoints", "descriptors", "scores", "scales", "oris")
 
@@ -210,6 +212,35 @@ def summarize(records: list[dict]) -> dict:
     return out
 
 
+def exit_test_cost(
+    with_exit: list[dict], full: list[dict], seed: int = 0, samples: int = BOOTSTRAP_SAMPLES
+) -> dict:
+    """What the exit test costs against full depth on the same pairs: the differences in
+    precision and robust AUC@5px (exit minus full, in points) with 95% intervals of a paired
+    bootstrap over pairs, so a difference can be told from the spread of the draw."""
+    if len(with_exit) != len(full) or not with_exit:
+        raise ValueError("exit_test_cost needs the same, non-empty list of pairs for both rows")
+    precision = np.array([[r["precision"] for r in rows] for rows in (with_exit, full)])
+    errors = np.array([[r["robust_error"] for r in rows] for rows in (with_exit, full)])
+    t = max(AUC_PX)
+
+    def deltas(index: np.ndarray) -> tuple[float, float]:
+        auc = [error_auc(e[index], (t,))[0] for e in errors]
+        return 100 * float(precision[0, index].mean() - precision[1, index].mean()), 100 * (
+            auc[0] - auc[1]
+        )
+
+    rng = np.random.default_rng(seed)
+    n = len(with_exit)
+    boot = np.array([deltas(rng.integers(0, n, n)) for _ in range(samples)])
+    point = deltas(np.arange(n))
+    out = {}
+    for k, name in enumerate(("precision", f"robust_auc@{t:g}px")):
+        low, high = np.percentile(boot[:, k], [2.5, 97.5])
+        out[name] = {"delta": point[k], "interval": [float(low), float(high)]}
+    return out
+
+
 # ---------------------------------------------------------------------------------------------
 # Matchers, as the pipeline builds and calls them
 # ---------------------------------------------------------------------------------------------
@@ -229,7 +260,8 @@ def matcher_variants(
             conf["model"]["allow_random_weights"] = True
         variants.append((name, conf))
         if full_depth:
-            variants.append((f"{name} (full depth)", merge(conf, {"model": {"model": FULL_DEPTH}})))
+            full = merge(conf, {"model": {"model": FULL_DEPTH}})
+            variants.append((name + FULL_DEPTH_SUFFIX, full))
     return variants
 
 
@@ -256,8 +288,8 @@ class TimedMatcher:
 
 def evaluate_matcher(
     conf: dict, pairs: list, robust: str, ransac_th: float, desc: str = "match"
-) -> tuple[dict, int | None]:
-    """Per-condition summary of one matcher conf, and the layers the model has (learned)."""
+) -> tuple[list[dict], int | None]:
+    """Per-pair records of one matcher conf, and the layers the model has (learned)."""
     model_conf = dict(conf["model"])
     matcher = get_matcher(model_conf.pop("name"))(model_conf)
     device = "cuda" if torch.cuda.is_available() else "cpu"
@@ -275,7 +307,7 @@ def evaluate_matcher(
         matches0, _ = matching._match_pair(timed, feats0, feats1, *names, dim, device)
         record = pair_metrics(feats0, feats1, matches0, H_gt, robust, ransac_th)
         records.append({**record, "seconds": timed.seconds, "stop": timed.stop})
-    return summarize(records), n_layers
+    return records, n_layers
 
 
 # ---------------------------------------------------------------------------------------------
@@ -320,7 +352,39 @@ def markdown_tables(report: dict) -> str:
             lines.append(
                 f"| {label} | " + " | ".join(cells) + f" | {layers} | {_fmt(m['ms_per_pair'])} |"
             )
+    lines += _exit_test_table(report)
     return "\n".join(lines) + "\n"
+
+
+def _exit_test_table(report: dict) -> list[str]:
+    """Exit test minus full depth, per learned preset and condition, with bootstrap intervals."""
+    rows = [
+        (condition, label, cost)
+        for condition, costs in report.get("exit_test", {}).items()
+        for label, cost in costs.items()
+    ]
+    if not rows:
+        return []
+    lines = [
+        "",
+        f"**Exit test against full depth** (exit minus full depth, points, same pairs; 95% "
+        f"interval of a paired bootstrap over pairs, {report['bootstrap_samples']} samples)",
+        "",
+        "| matcher | condition | layers | Δ PR@3px [95%] | Δ AUC@5px [95%] |",
+        "|---|---|---:|---|---|",
+    ]
+    for condition, label, cost in rows:
+        m = report["results"][condition][label]
+        cells = [
+            f"{c['delta']:+.1f} [{c['interval'][0]:+.1f}, {c['interval'][1]:+.1f}]"
+            for c in (cost["precision"], cost["robust_auc@5px"])
+        ]
+        lines.append(
+            f"| {label} | {condition} | {m['layers']:.2f} / {m['n_layers']} | "
+            + " | ".join(cells)
+            + " |"
+        )
+    return lines
 
 
 def write_section(path: Path, section: str, title: str = "# Homography evaluation") -> Path:
@@ -374,19 +438,24 @@ def evaluate(
     seed = conf["seed"] + SEED_OFFSET if seed is None else seed
     cache_dir = Path(conf["cache_dir"] if cache_dir is None else cache_dir)
     variants = matcher_variants(matchers, random_weights, full_depth)
-    results, photos = {}, {}
+    results, exit_test, photos = {}, {}, {}
     for condition in CONDITIONS:
         data_conf = pair_conf(conf, condition, max_keypoints, photo_dirs)
         path = cache_path(cache_dir, data_conf, seed, condition)
         photos = build_pairs(path, data_conf, seed, num_pairs)
         pairs = load_pairs(path, num_pairs)
-        results[condition] = {}
+        results[condition], exit_test[condition], records = {}, {}, {}
         for label, matcher_conf in variants:
-            summary, n_layers = evaluate_matcher(
+            records[label], n_layers = evaluate_matcher(
                 matcher_conf, pairs, estimator, ransac_th, desc=f"{label} {condition}"
             )
+            summary = summarize(records[label])
             results[condition][label] = {**summary, "n_layers": n_layers}
             logger.info("%s %s: %s", condition, label, json.dumps(_json_ready(summary)))
+        for label in records:
+            if label + FULL_DEPTH_SUFFIX in records:
+                cost = exit_test_cost(records[label], records[label + FULL_DEPTH_SUFFIX], seed)
+                exit_test[condition][label] = cost
     report = {
         "command": command,
         "num_pairs": num_pairs,
@@ -403,6 +472,8 @@ def evaluate(
         "device": "cuda" if torch.cuda.is_available() else "cpu",
         "matchers": {label: c for label, c in variants},
         "results": results,
+        "exit_test": exit_test,
+        "bootstrap_samples": BOOTSTRAP_SAMPLES,
     }
     tables = markdown_tables(report)
     logger.info("Homography evaluation:\n%s", tables)

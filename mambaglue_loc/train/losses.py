@@ -5,7 +5,8 @@ layer (deep supervision), plus the unmatchable terms with weight 1/2 per image:
     L = -1/N sum_n ( mean_{(i,j) in M} log P_ij + 1/2 mean_{i in A~} log(1 - sigma_i)
                      + 1/2 mean_{j in B~} log(1 - sigma_j) )
 Stage 2 (`confidence_loss`): binary cross-entropy of each layer's confidence, label = "the
-match of this point at layer n equals its match at the last layer".
+match of this point at layer n equals its match at the last layer", the rare points whose
+match still changes weighted `change_weight` times (a stage's `loss_options`).
 """
 
 from __future__ import annotations
@@ -49,25 +50,58 @@ def matching_loss(outputs: dict, batch: dict) -> tuple[torch.Tensor, dict]:
     return loss, metrics
 
 
-def confidence_loss(outputs: dict, batch: dict) -> tuple[torch.Tensor, dict]:
-    """Stage 2: BCE on 'this layer's match (or no-match) already equals the last layer's'."""
+def ranking_auc(scores: torch.Tensor, labels: torch.Tensor) -> torch.Tensor:
+    """Probability that a random positive scores above a random negative, ties counting half
+    (0.5: no ranking, as for a constant score; NaN without both classes)."""
+    scores, labels = scores.float().flatten(), labels.bool().flatten()
+    positives, negatives = int(labels.sum()), int((~labels).sum())
+    if positives == 0 or negatives == 0:
+        return torch.tensor(float("nan"))
+    _, inverse, counts = torch.unique(scores, return_inverse=True, return_counts=True)
+    last = counts.cumsum(0).to(scores.dtype)
+    ranks = (last - (counts - 1) / 2)[inverse]  # ties share their mean rank
+    return (ranks[labels].sum() - positives * (positives + 1) / 2) / (positives * negatives)
+
+
+def confidence_loss(
+    outputs: dict, batch: dict, change_weight: float = 1.0
+) -> tuple[torch.Tensor, dict]:
+    """Stage 2: BCE on 'this layer's match (or no-match) already equals the last layer's'.
+    Points whose match still changes are rare (2-6% per layer here): their terms weigh
+    `change_weight` times more, so that the heads learn to single them out rather than
+    calling every point final (docs/model_card.md). Metrics: accuracy, the share of points
+    labelled final (the accuracy of a head that calls every point final), and the ranking AUC
+    of final against changing points."""
     final = outputs["log_assignments"][-1].detach()
     final0, final1 = final[:, :-1, :].argmax(2), final[:, :, :-1].argmax(1)
     valid0, valid1 = batch["image0"]["mask"].float(), batch["image1"]["mask"].float()
-    losses, accuracies = [], []
+    losses, accuracies, final_shares, aucs = [], [], [], []
     for layer, (logits0, logits1) in enumerate(
         zip(outputs["confidence_logits0"], outputs["confidence_logits1"], strict=True)
     ):
         now = outputs["log_assignments"][layer].detach()
         same0 = (now[:, :-1, :].argmax(2) == final0).float()
         same1 = (now[:, :, :-1].argmax(1) == final1).float()
-        bce0 = F.binary_cross_entropy_with_logits(logits0.float(), same0, reduction="none")
-        bce1 = F.binary_cross_entropy_with_logits(logits1.float(), same1, reduction="none")
+        weight0, weight1 = (change_weight - (change_weight - 1) * same for same in (same0, same1))
+        bce0 = F.binary_cross_entropy_with_logits(
+            logits0.float(), same0, weight=weight0, reduction="none"
+        )
+        bce1 = F.binary_cross_entropy_with_logits(
+            logits1.float(), same1, weight=weight1, reduction="none"
+        )
         losses.append((_masked_mean(bce0, valid0) + _masked_mean(bce1, valid1)) / 2)
         correct0 = ((logits0 > 0).float() == same0).float()
         accuracies.append(_masked_mean(correct0, valid0))
+        final_shares.append(_masked_mean(same0, valid0))
+        valid = batch["image0"]["mask"]
+        aucs.append(ranking_auc(logits0.detach()[valid], same0[valid]))
     loss = torch.stack(losses).mean()
-    return loss, {"loss": loss.detach(), "confidence_accuracy": torch.stack(accuracies).mean()}
+    return loss, {
+        "loss": loss.detach(),
+        "confidence_accuracy": torch.stack(accuracies).mean(),
+        "confidence_final_share": torch.stack(final_shares).mean(),
+        "confidence_auc": torch.stack(aucs).nanmean(),
+    }
 
 
 LOSSES = {"matching": matching_loss, "confidence": confidence_loss}

@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import argparse
 import csv
+import functools
 import logging
 import math
 import os
@@ -310,7 +311,7 @@ def train(
         if optimizer_state is not None and optimizer_state.get("stage") == stage["name"]:
             optimizer.load_state_dict(optimizer_state["state"])
         optimizer_state = None
-        loss_fn = LOSSES[stage["loss"]]
+        loss_fn = functools.partial(LOSSES[stage["loss"]], **stage.get("loss_options", {}))
         dataset = pairs(stage["data"], "train")
         size = stage.get("train_pairs", len(dataset))  # a stage may use only the first pairs
         if size > len(dataset):

@@ -80,10 +80,13 @@ stages:
     batch_size: 4
     lr: 1.0e-4
     warmup: 0
+  # The heads of `confidence` call every point final (ranking AUC 0.55): the points whose
+  # match still changes (about 2%) weigh 10x here, over 1,200 steps (docs/model_card.md).
   - name: confidence_2
     loss: confidence
+    loss_options: {change_weight: 10.0}
     data: homography
-    steps: 150
+    steps: 1200
     batch_size: 4
     lr: 1.0e-3
     warmup: 0

@@ -1,0 +1,105 @@
+"""Precision, correct matches and AUC of the learned presets at several filter thresholds.
+
+    python scripts/sweep_filter_threshold.py --seed 30000 --num_pairs 200 --output runs/sweep.md
+
+How the presets' `filter_threshold` was chosen: on a draw of validation homography pairs other
+than the evaluation's (`--seed`; the evaluation uses the training seed + 20000), each learned
+preset runs once per pair and variant (exit test, full depth) with no threshold, and the
+mutual matches are then cut at each threshold — `filter_matches` keeps a mutual match exactly
+when its score exceeds the threshold, and neither the exit test nor pruning reads it, so this
+equals one evaluation per threshold. NN-ratio on the same pairs is the reference row.
+"""
+
+from __future__ import annotations
+
+import argparse
+import copy
+import logging
+from pathlib import Path
+
+import numpy as np
+import torch
+from tqdm import tqdm
+
+from mambaglue_loc import io, matching
+from mambaglue_loc.eval import homography as hom
+from mambaglue_loc.matchers import get_matcher
+from mambaglue_loc.presets import merge
+
+THRESHOLDS = (0.1, 0.2, 0.3, 0.4, 0.5, 0.6, 0.7, 0.8)
+
+
+def run_matcher(conf: dict, pairs: list) -> list[dict]:
+    """matches0, scores0 and layers run of every pair, as `evaluate_matcher` calls the matcher."""
+    model_conf = dict(conf["model"])
+    matcher = get_matcher(model_conf.pop("name"))(model_conf)
+    if hasattr(matcher, "eval"):
+        matcher = matcher.eval()
+    timed = hom.TimedMatcher(matcher)
+    dim = getattr(matcher, "descriptor_dim", None)
+    out = []
+    for i, (feats0, feats1, _) in enumerate(tqdm(pairs, unit="pair")):
+        matches0, scores0 = matching._match_pair(
+            timed, feats0, feats1, f"{i}/0", f"{i}/1", dim, "cpu"
+        )
+        out.append({"matches0": matches0, "scores0": scores0, "stop": timed.stop})
+    return out
+
+
+def summary_at(pairs: list, runs: list[dict], threshold: float | None) -> dict:
+    """The evaluation's summary of `runs` with the matches at or below `threshold` dropped."""
+    records = []
+    for (feats0, feats1, H_gt), run in zip(pairs, runs, strict=True):
+        matches0 = run["matches0"]
+        if threshold is not None:
+            matches0 = np.where(run["scores0"] > threshold, matches0, -1)
+        record = hom.pair_metrics(feats0, feats1, matches0, H_gt, "pycolmap", 2.0)
+        records.append({**record, "seconds": 0.0, "stop": run["stop"]})
+    return hom.summarize(records)
+
+
+def row(label: str, threshold: str, s: dict) -> str:
+    layers = "–" if s["layers"] is None else f"{s['layers']:.2f}"
+    return (
+        f"| {label} | {threshold} | {s['precision']:.1f} | {s['correct']:.1f} | "
+        f"{s['matches']:.1f} | {s['robust_auc@5px']:.1f} | {layers} |"
+    )
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--seed", type=int, default=30000)
+    parser.add_argument("--num_pairs", type=int, default=200)
+    parser.add_argument("--matchers", default="lightglue,mambaglue")
+    parser.add_argument("--output", default="runs/sweep_filter_threshold.md")
+    parser.add_argument("--threads", type=int, default=2)
+    args = parser.parse_args()
+    logging.basicConfig(level=logging.INFO, format="%(asctime)s %(levelname)s %(message)s")
+    torch.set_num_threads(args.threads)
+    conf = hom.load_conf(hom.DEFAULT_TRAIN_CONF)
+    lines = [f"Seed {args.seed}, {args.num_pairs} pairs per condition, 1024 keypoints.", ""]
+    header = "| matcher | threshold | PR@3px | correct | matches | AUC@5px | layers |"
+    for condition in hom.CONDITIONS:
+        data_conf = hom.pair_conf(conf, condition, 1024, None)
+        path = hom.cache_path(Path(conf["cache_dir"]), data_conf, args.seed, condition)
+        hom.build_pairs(path, data_conf, args.seed, args.num_pairs)
+        pairs = hom.load_pairs(path, args.num_pairs)
+        lines += [f"## {condition}", "", header, "|---|---:|---:|---:|---:|---:|---:|"]
+        nn = summary_at(pairs, run_matcher(copy.deepcopy(matching.confs["nn-ratio"]), pairs), None)
+        lines.append(row("nn-ratio", "–", nn))
+        for name in args.matchers.split(","):
+            for label, variant in ((name, {}), (f"{name} (full depth)", hom.FULL_DEPTH)):
+                conf_m = merge(
+                    matching.confs[name], {"model": {"model": {**variant, "filter_threshold": -1}}}
+                )
+                runs = run_matcher(conf_m, pairs)
+                for t in THRESHOLDS:
+                    lines.append(row(label, f"{t:g}", summary_at(pairs, runs, t)))
+        lines.append("")
+    text = "\n".join(lines) + "\n"
+    print(text)
+    io.write_text_atomic(Path(args.output), text)
+
+
+if __name__ == "__main__":
+    main()
