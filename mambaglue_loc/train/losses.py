@@ -67,14 +67,15 @@ def confidence_loss(
     outputs: dict, batch: dict, change_weight: float = 1.0
 ) -> tuple[torch.Tensor, dict]:
     """Stage 2: BCE on 'this layer's match (or no-match) already equals the last layer's'.
-    Points whose match still changes are rare (2-6% per layer here): their terms weigh
+    Points whose match still changes are rare (about 2% here): their terms weigh
     `change_weight` times more, so that the heads learn to single them out rather than
     calling every point final (docs/model_card.md). Metrics: accuracy, the share of points
     labelled final (the accuracy of a head that calls every point final), and the ranking AUC
     of final against changing points."""
     final = outputs["log_assignments"][-1].detach()
     final0, final1 = final[:, :-1, :].argmax(2), final[:, :, :-1].argmax(1)
-    valid0, valid1 = batch["image0"]["mask"].float(), batch["image1"]["mask"].float()
+    mask0 = batch["image0"]["mask"]
+    valid0, valid1 = mask0.float(), batch["image1"]["mask"].float()
     losses, accuracies, final_shares, aucs = [], [], [], []
     for layer, (logits0, logits1) in enumerate(
         zip(outputs["confidence_logits0"], outputs["confidence_logits1"], strict=True)
@@ -93,8 +94,7 @@ def confidence_loss(
         correct0 = ((logits0 > 0).float() == same0).float()
         accuracies.append(_masked_mean(correct0, valid0))
         final_shares.append(_masked_mean(same0, valid0))
-        valid = batch["image0"]["mask"]
-        aucs.append(ranking_auc(logits0.detach()[valid], same0[valid]))
+        aucs.append(ranking_auc(logits0.detach()[mask0], same0[mask0]))
     loss = torch.stack(losses).mean()
     return loss, {
         "loss": loss.detach(),
