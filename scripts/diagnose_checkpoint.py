@@ -21,6 +21,7 @@ from mambaglue_loc.eval.homography import CORRECT_PX, reprojection_error
 from mambaglue_loc.matchers.nearest_neighbor import NearestNeighbor
 from mambaglue_loc.models.mambaglue import filter_matches
 from mambaglue_loc.train.data import CachedPairs, cache_paths
+from mambaglue_loc.train.losses import ranking_auc
 from mambaglue_loc.train.trainer import build_model, collate, load_conf
 
 THRESHOLDS = (0.05, 0.1, 0.2, 0.3)
@@ -37,15 +38,6 @@ def correct_matches(batch: dict, p: int, m0: torch.Tensor) -> tuple[float, int]:
     error = reprojection_error(k0, k1, batch["H_1from0"][p].numpy())
     correct = int((error < CORRECT_PX).sum())
     return correct / len(k0), correct
-
-
-def ranking_auc(positive: np.ndarray, negative: np.ndarray) -> float:
-    """Probability that a random positive scores above a random negative (ties count half)."""
-    scores = np.concatenate([positive, negative])
-    _, inverse, counts = np.unique(scores, return_inverse=True, return_counts=True)
-    ranks = (np.cumsum(counts) - (counts - 1) / 2)[inverse]  # 1-based, ties share their mean
-    n_pos, n_neg = len(positive), len(negative)
-    return float((ranks[:n_pos].sum() - n_pos * (n_pos + 1) / 2) / (n_pos * n_neg))
 
 
 def main() -> None:
@@ -95,10 +87,12 @@ def main() -> None:
     for (layer, th), values in stats.items():
         precision, correct = np.mean(values, 0)
         print(f"{layer:5d}  {th:9.2f}  {precision:9.3f}  {correct:7.1f}")
-    positive, unmatchable = (torch.cat(side).numpy() for side in zip(*matchability, strict=True))
+    positive, unmatchable = (torch.cat(side) for side in zip(*matchability, strict=True))
+    labels = torch.cat([torch.ones_like(positive), torch.zeros_like(unmatchable)])
+    auc = ranking_auc(torch.cat([positive, unmatchable]), labels)
     print(
         f"matchability (last layer): labelled matches {positive.mean():.2f}, unmatchable "
-        f"{unmatchable.mean():.2f}, AUC {ranking_auc(positive, unmatchable):.3f}"
+        f"{unmatchable.mean():.2f}, AUC {auc:.3f}"
     )
 
 

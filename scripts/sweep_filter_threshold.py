@@ -13,49 +13,27 @@ equals one evaluation per threshold. NN-ratio on the same pairs is the reference
 from __future__ import annotations
 
 import argparse
-import copy
 import logging
 from pathlib import Path
 
 import numpy as np
 import torch
-from tqdm import tqdm
 
 from mambaglue_loc import io, matching
 from mambaglue_loc.eval import homography as hom
-from mambaglue_loc.matchers import get_matcher
 from mambaglue_loc.presets import merge
 
 THRESHOLDS = (0.1, 0.2, 0.3, 0.4, 0.5, 0.6, 0.7, 0.8)
 
 
-def run_matcher(conf: dict, pairs: list) -> list[dict]:
-    """matches0, scores0 and layers run of every pair, as `evaluate_matcher` calls the matcher."""
-    model_conf = dict(conf["model"])
-    matcher = get_matcher(model_conf.pop("name"))(model_conf)
-    if hasattr(matcher, "eval"):
-        matcher = matcher.eval()
-    timed = hom.TimedMatcher(matcher)
-    dim = getattr(matcher, "descriptor_dim", None)
-    out = []
-    for i, (feats0, feats1, _) in enumerate(tqdm(pairs, unit="pair")):
-        matches0, scores0 = matching._match_pair(
-            timed, feats0, feats1, f"{i}/0", f"{i}/1", dim, "cpu"
-        )
-        out.append({"matches0": matches0, "scores0": scores0, "stop": timed.stop})
-    return out
-
-
 def summary_at(pairs: list, runs: list[dict], threshold: float | None) -> dict:
     """The evaluation's summary of `runs` with the matches at or below `threshold` dropped."""
-    records = []
-    for (feats0, feats1, H_gt), run in zip(pairs, runs, strict=True):
-        matches0 = run["matches0"]
-        if threshold is not None:
-            matches0 = np.where(run["scores0"] > threshold, matches0, -1)
-        record = hom.pair_metrics(feats0, feats1, matches0, H_gt, "pycolmap", 2.0)
-        records.append({**record, "seconds": 0.0, "stop": run["stop"]})
-    return hom.summarize(records)
+    if threshold is not None:
+        runs = [
+            {**run, "matches0": np.where(run["scores0"] > threshold, run["matches0"], -1)}
+            for run in runs
+        ]
+    return hom.summarize(hom.pair_records(pairs, runs, "pycolmap", 2.0))
 
 
 def row(label: str, threshold: str, s: dict) -> str:
@@ -85,14 +63,15 @@ def main() -> None:
         hom.build_pairs(path, data_conf, args.seed, args.num_pairs)
         pairs = hom.load_pairs(path, args.num_pairs)
         lines += [f"## {condition}", "", header, "|---|---:|---:|---:|---:|---:|---:|"]
-        nn = summary_at(pairs, run_matcher(copy.deepcopy(matching.confs["nn-ratio"]), pairs), None)
+        nn_runs, _ = hom.run_matcher(matching.confs["nn-ratio"], pairs, "nn-ratio")
+        nn = summary_at(pairs, nn_runs, None)
         lines.append(row("nn-ratio", "–", nn))
         for name in args.matchers.split(","):
-            for label, variant in ((name, {}), (f"{name} (full depth)", hom.FULL_DEPTH)):
+            for label, variant in ((name, {}), (name + hom.FULL_DEPTH_SUFFIX, hom.FULL_DEPTH)):
                 conf_m = merge(
                     matching.confs[name], {"model": {"model": {**variant, "filter_threshold": -1}}}
                 )
-                runs = run_matcher(conf_m, pairs)
+                runs, _ = hom.run_matcher(conf_m, pairs, label)
                 for t in THRESHOLDS:
                     lines.append(row(label, f"{t:g}", summary_at(pairs, runs, t)))
         lines.append("")

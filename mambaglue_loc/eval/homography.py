@@ -286,10 +286,9 @@ class TimedMatcher:
         return pred
 
 
-def evaluate_matcher(
-    conf: dict, pairs: list, robust: str, ransac_th: float, desc: str = "match"
-) -> tuple[list[dict], int | None]:
-    """Per-pair records of one matcher conf, and the layers the model has (learned)."""
+def run_matcher(conf: dict, pairs: list, desc: str = "match") -> tuple[list[dict], int | None]:
+    """matches0, scores0, seconds and layers run (`stop`) of one matcher conf on every pair, as
+    `match_features` calls it; and the layers the model has (learned)."""
     model_conf = dict(conf["model"])
     matcher = get_matcher(model_conf.pop("name"))(model_conf)
     device = "cuda" if torch.cuda.is_available() else "cpu"
@@ -298,16 +297,37 @@ def evaluate_matcher(
     dim = getattr(matcher, "descriptor_dim", None)
     n_layers = getattr(getattr(matcher, "net", None), "conf", {}).get("n_layers")
     timed = TimedMatcher(matcher)
-    records = []
-    for i, (feats0, feats1, H_gt) in enumerate(tqdm(pairs, desc=desc, unit="pair")):
+    runs = []
+    for i, (feats0, feats1, _) in enumerate(tqdm(pairs, desc=desc, unit="pair")):
         names = (f"pair{i}/0", f"pair{i}/1")
         if i == 0:  # warm-up, not timed: first calls allocate and pick kernels
             matching._match_pair(timed, feats0, feats1, *names, dim, device)
         timed.seconds, timed.stop = 0.0, None
-        matches0, _ = matching._match_pair(timed, feats0, feats1, *names, dim, device)
-        record = pair_metrics(feats0, feats1, matches0, H_gt, robust, ransac_th)
-        records.append({**record, "seconds": timed.seconds, "stop": timed.stop})
-    return records, n_layers
+        matches0, scores0 = matching._match_pair(timed, feats0, feats1, *names, dim, device)
+        runs.append(
+            {"matches0": matches0, "scores0": scores0, "seconds": timed.seconds, "stop": timed.stop}
+        )
+    return runs, n_layers
+
+
+def pair_records(pairs: list, runs: list[dict], robust: str, ransac_th: float) -> list[dict]:
+    """`pair_metrics` of each pair's matches, with its time and layers run."""
+    return [
+        {
+            **pair_metrics(feats0, feats1, run["matches0"], H_gt, robust, ransac_th),
+            "seconds": run["seconds"],
+            "stop": run["stop"],
+        }
+        for (feats0, feats1, H_gt), run in zip(pairs, runs, strict=True)
+    ]
+
+
+def evaluate_matcher(
+    conf: dict, pairs: list, robust: str, ransac_th: float, desc: str = "match"
+) -> tuple[list[dict], int | None]:
+    """Per-pair records of one matcher conf, and the layers the model has (learned)."""
+    runs, n_layers = run_matcher(conf, pairs, desc)
+    return pair_records(pairs, runs, robust, ransac_th), n_layers
 
 
 # ---------------------------------------------------------------------------------------------
