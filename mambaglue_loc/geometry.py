@@ -16,19 +16,19 @@ def warp_points(points: np.ndarray, H: np.ndarray) -> np.ndarray:
 
 
 def estimate_homography(
-    p0: np.ndarray, p1: np.ndarray, method: str, threshold: float
+    p0: np.ndarray, p1: np.ndarray, method: str, threshold: float, seed: int = 0
 ) -> np.ndarray | None:
     """`pycolmap` (LO-RANSAC), `opencv` (USAC_MAGSAC) or `dlt` (least squares on all
-    matches, no outlier rejection); seeded, so reruns agree."""
+    matches, no outlier rejection); the random sampling is seeded by `seed`, so reruns agree."""
     if len(p0) < 4:
         return None
     p0, p1 = p0.astype(np.float64), p1.astype(np.float64)
     if method == "pycolmap":
         options = pycolmap.RANSACOptions()
-        options.max_error, options.random_seed = threshold, 0
+        options.max_error, options.random_seed = threshold, seed
         result = pycolmap.estimate_homography_matrix(p0, p1, options)
         return None if result is None else result["H"]
-    cv2.setRNGSeed(0)
+    cv2.setRNGSeed(seed)
     if method == "opencv":
         H, _ = cv2.findHomography(
             p0, p1, cv2.USAC_MAGSAC, threshold, maxIters=10_000, confidence=0.9999

@@ -46,37 +46,47 @@ def test_pair_metrics_with_planted_wrong_matches():
     matches0[wrong] = [1, 6, 11, 16, 21]  # planted: the neighbour's target, tens of px off
     f0 = {"keypoints": k0.astype(np.float32), "image_size": np.array([640, 480])}
     f1 = {"keypoints": k1.astype(np.float32), "image_size": np.array([640, 480])}
-    m = ev.pair_metrics(f0, f1, matches0, H, "pycolmap", 2.0)
+    m = ev.pair_metrics(f0, f1, matches0, H, "pycolmap", 2.0, ransac_seeds=3)
     assert (m["matches"], m["correct"]) == (30, 25)
     assert m["precision"] == pytest.approx(25 / 30)
-    assert m["robust_error"] < 1.0 < m["dlt_error"]  # DLT has no outlier rejection
-    none = ev.pair_metrics(f0, f1, np.full(40, -1), H, "opencv", 2.0)
-    assert (none["matches"], none["precision"], none["robust_error"]) == (0, 0.0, math.inf)
+    assert len(m["robust_errors"]) == 3  # one robust fit per seed of its sampling
+    assert max(m["robust_errors"]) < 1.0 < m["dlt_error"]  # DLT has no outlier rejection
+    none = ev.pair_metrics(f0, f1, np.full(40, -1), H, "opencv", 2.0, ransac_seeds=2)
+    assert (none["matches"], none["precision"], none["robust_errors"]) == (0, 0.0, [math.inf] * 2)
+
+
+def test_seed_mean_auc_averages_the_seeds():
+    errors = np.array([[1.0, 3.0], [2.0, 4.0], [math.inf, 0.5]])  # 3 pairs x 2 seeds
+    per_seed = [ev.error_auc(errors[:, s], (5.0,))[0] for s in range(2)]
+    assert ev.seed_mean_auc(errors, (5.0,)) == pytest.approx([np.mean(per_seed)])
+    assert per_seed[0] != pytest.approx(per_seed[1])  # the test would not see a mix-up
 
 
 def test_exit_test_cost_paired_bootstrap():
     rng = np.random.default_rng(0)
     full = [
-        {"precision": p, "robust_error": e}
-        for p, e in zip(rng.random(60), rng.random(60) * 8, strict=True)
+        {"precision": p, "robust_errors": [e, e + s]}
+        for p, e, s in zip(rng.random(60), rng.random(60) * 8, rng.random(60), strict=True)
     ]
     same = ev.exit_test_cost(full, full, samples=200)
     for name in ("precision", "robust_auc@5px"):
         assert same[name] == {"delta": 0.0, "interval": [0.0, 0.0]}
     # exit worse on every pair: 10 points of precision less, each corner error 1 px larger
     worse = [
-        {"precision": r["precision"] - 0.1, "robust_error": r["robust_error"] + 1} for r in full
+        {"precision": r["precision"] - 0.1, "robust_errors": [e + 1 for e in r["robust_errors"]]}
+        for r in full
     ]
     cost = ev.exit_test_cost(worse, full, samples=200)
     assert cost["precision"]["delta"] == pytest.approx(-10.0)
     auc = cost["robust_auc@5px"]
     assert auc["interval"][0] <= auc["delta"] <= auc["interval"][1] < 0
     expected = [
-        ev.error_auc([r["robust_error"] for r in rows], (5.0,))[0] for rows in (worse, full)
+        ev.seed_mean_auc(np.array([r["robust_errors"] for r in rows]), (5.0,))[0]
+        for rows in (worse, full)
     ]
     assert auc["delta"] == pytest.approx(100 * (expected[0] - expected[1]))
     # a noisy difference that favours neither: the interval straddles zero
-    noisy = [{**r, "robust_error": r["robust_error"] + rng.normal(0, 2)} for r in full]
+    noisy = [{**r, "robust_errors": list(rng.random(2) * 8)} for r in full]  # same spread
     low, high = ev.exit_test_cost(noisy, full, samples=200)["robust_auc@5px"]["interval"]
     assert low < 0 < high
     with pytest.raises(ValueError, match="same"):

@@ -52,6 +52,7 @@ CONDITIONS = {"day": (0.0, 0.0), "night": (0.0, 1.0)}  # night probability of im
 SEED_OFFSET = 20_000  # training pairs use conf seed, validation pairs seed + 10_000
 CORRECT_PX = 3.0
 AUC_PX = (1.0, 3.0, 5.0)
+RANSAC_SEEDS = 8  # the robust AUC is the mean over this many seeds of the random sampling
 FULL_DEPTH = {"depth_confidence": -1, "width_confidence": -1}
 FULL_DEPTH_SUFFIX = " (full depth)"
 BOOTSTRAP_SAMPLES = 2000
@@ -179,9 +180,16 @@ def reprojection_error(p0: np.ndarray, p1: np.ndarray, H_1from0: np.ndarray) -> 
 
 
 def pair_metrics(
-    feats0: dict, feats1: dict, matches0: np.ndarray, H_gt: np.ndarray, robust: str, th: float
+    feats0: dict,
+    feats1: dict,
+    matches0: np.ndarray,
+    H_gt: np.ndarray,
+    robust: str,
+    th: float,
+    ransac_seeds: int = RANSAC_SEEDS,
 ) -> dict:
-    """Precision at 3 px, correct and total matches, corner errors of a robust and a DLT fit."""
+    """Precision at 3 px, correct and total matches, and the corner errors of a DLT fit and of
+    a robust fit for each of `ransac_seeds` seeds (0, 1, ...) of its random sampling."""
     valid = matches0 > -1
     p0, p1 = feats0["keypoints"][valid], feats1["keypoints"][matches0[valid]]
     correct = int((reprojection_error(p0, p1, H_gt) < CORRECT_PX).sum()) if len(p0) else 0
@@ -190,9 +198,20 @@ def pair_metrics(
         "precision": correct / len(p0) if len(p0) else 0.0,
         "correct": correct,
         "matches": len(p0),
-        "robust_error": corner_error(estimate_homography(p0, p1, robust, th), H_gt, size),
+        "robust_errors": [
+            corner_error(estimate_homography(p0, p1, robust, th, seed), H_gt, size)
+            for seed in range(ransac_seeds)
+        ],
         "dlt_error": corner_error(estimate_homography(p0, p1, "dlt", th), H_gt, size),
     }
+
+
+def seed_mean_auc(errors: np.ndarray, thresholds: tuple[float, ...]) -> list[float]:
+    """`error_auc` of pairs x seeds corner errors: one AUC per seed, then their mean. A robust
+    estimate moves with its random sampling (on 500 night pairs, AUC@5px 14.8 to 16.6 over
+    eight seeds on the same matches), so one seed cannot resolve a point."""
+    per_seed = [error_auc(errors[:, s], thresholds) for s in range(errors.shape[1])]
+    return np.mean(per_seed, 0).tolist()
 
 
 def summarize(records: list[dict]) -> dict:
@@ -203,10 +222,18 @@ def summarize(records: list[dict]) -> dict:
         "matches": float(np.mean([r["matches"] for r in records])),
         "ms_per_pair": 1000 * float(np.mean([r["seconds"] for r in records])),
     }
-    for est in ("robust", "dlt"):
-        aucs = error_auc([r[f"{est}_error"] for r in records], AUC_PX)
-        for t, a in zip(AUC_PX, aucs, strict=True):
+    robust = np.array([r["robust_errors"] for r in records], np.float64)
+    aucs = {
+        "robust": seed_mean_auc(robust, AUC_PX),
+        "dlt": error_auc([r["dlt_error"] for r in records], AUC_PX),
+    }
+    for est, values in aucs.items():
+        for t, a in zip(AUC_PX, values, strict=True):
             out[f"{est}_auc@{t:g}px"] = 100 * a
+    t = max(AUC_PX)
+    out[f"robust_auc@{t:g}px_by_seed"] = [
+        100 * error_auc(robust[:, s], (t,))[0] for s in range(robust.shape[1])
+    ]
     stops = [r["stop"] for r in records if r.get("stop") is not None]
     out["layers"] = float(np.mean(stops)) if stops else None
     return out
@@ -216,16 +243,17 @@ def exit_test_cost(
     with_exit: list[dict], full: list[dict], seed: int = 0, samples: int = BOOTSTRAP_SAMPLES
 ) -> dict:
     """What the exit test costs against full depth on the same pairs: the differences in
-    precision and robust AUC@5px (exit minus full, in points) with 95% intervals of a paired
-    bootstrap over pairs, so a difference can be told from the spread of the draw."""
+    precision and robust AUC@5px (exit minus full, in points; the AUC a mean over the records'
+    RANSAC seeds) with 95% intervals of a paired bootstrap over pairs, so a difference can be
+    told from the spread of the draw."""
     if len(with_exit) != len(full) or not with_exit:
         raise ValueError("exit_test_cost needs the same, non-empty list of pairs for both rows")
     precision = np.array([[r["precision"] for r in rows] for rows in (with_exit, full)])
-    errors = np.array([[r["robust_error"] for r in rows] for rows in (with_exit, full)])
+    errors = np.array([[r["robust_errors"] for r in rows] for rows in (with_exit, full)])
     t = max(AUC_PX)
 
     def deltas(index: np.ndarray) -> tuple[float, float]:
-        auc = [error_auc(e[index], (t,))[0] for e in errors]
+        auc = [seed_mean_auc(e[index], (t,))[0] for e in errors]
         return 100 * float(precision[0, index].mean() - precision[1, index].mean()), 100 * (
             auc[0] - auc[1]
         )
@@ -310,11 +338,13 @@ def run_matcher(conf: dict, pairs: list, desc: str = "match") -> tuple[list[dict
     return runs, n_layers
 
 
-def pair_records(pairs: list, runs: list[dict], robust: str, ransac_th: float) -> list[dict]:
+def pair_records(
+    pairs: list, runs: list[dict], robust: str, ransac_th: float, ransac_seeds: int = RANSAC_SEEDS
+) -> list[dict]:
     """`pair_metrics` of each pair's matches, with its time and layers run."""
     return [
         {
-            **pair_metrics(feats0, feats1, run["matches0"], H_gt, robust, ransac_th),
+            **pair_metrics(feats0, feats1, run["matches0"], H_gt, robust, ransac_th, ransac_seeds),
             "seconds": run["seconds"],
             "stop": run["stop"],
         }
@@ -323,11 +353,16 @@ def pair_records(pairs: list, runs: list[dict], robust: str, ransac_th: float) -
 
 
 def evaluate_matcher(
-    conf: dict, pairs: list, robust: str, ransac_th: float, desc: str = "match"
+    conf: dict,
+    pairs: list,
+    robust: str,
+    ransac_th: float,
+    desc: str = "match",
+    ransac_seeds: int = RANSAC_SEEDS,
 ) -> tuple[list[dict], int | None]:
     """Per-pair records of one matcher conf, and the layers the model has (learned)."""
     runs, n_layers = run_matcher(conf, pairs, desc)
-    return pair_records(pairs, runs, robust, ransac_th), n_layers
+    return pair_records(pairs, runs, robust, ransac_th, ransac_seeds), n_layers
 
 
 # ---------------------------------------------------------------------------------------------
@@ -348,7 +383,8 @@ def markdown_tables(report: dict) -> str:
         f"textured validation photos (of {report['photos']['val_photos']} in the val split), "
         f"{report['image_size'][0]}x{report['image_size'][1]} px, at most "
         f"{report['max_keypoints']} SIFT keypoints, seed {report['seed']}, "
-        f"{robust} threshold {report['ransac_th']:g} px, device {report['device']}.",
+        f"{robust} threshold {report['ransac_th']:g} px, its AUC the mean over "
+        f"{report['ransac_seeds']} seeds of its sampling, device {report['device']}.",
     ]
     if report["random_weights"]:
         lines += [
@@ -444,6 +480,7 @@ def evaluate(
     seed: int | None = None,
     estimator: str = "pycolmap",
     ransac_th: float = 2.0,
+    ransac_seeds: int = RANSAC_SEEDS,
     random_weights: bool = False,
     full_depth: bool = True,
     command: str = "",
@@ -454,6 +491,8 @@ def evaluate(
         raise ValueError(f"Unknown robust estimator {estimator!r} (pycolmap | opencv)")
     if num_pairs < 1:
         raise ValueError(f"num_pairs must be positive, got {num_pairs}")
+    if ransac_seeds < 1:
+        raise ValueError(f"ransac_seeds must be positive, got {ransac_seeds}")
     conf = load_conf(train_conf)
     seed = conf["seed"] + SEED_OFFSET if seed is None else seed
     cache_dir = Path(conf["cache_dir"] if cache_dir is None else cache_dir)
@@ -467,7 +506,7 @@ def evaluate(
         results[condition], exit_test[condition], records = {}, {}, {}
         for label, matcher_conf in variants:
             records[label], n_layers = evaluate_matcher(
-                matcher_conf, pairs, estimator, ransac_th, desc=f"{label} {condition}"
+                matcher_conf, pairs, estimator, ransac_th, f"{label} {condition}", ransac_seeds
             )
             summary = summarize(records[label])
             results[condition][label] = {**summary, "n_layers": n_layers}
@@ -487,6 +526,7 @@ def evaluate(
         "seed": seed,
         "estimator": estimator,
         "ransac_th": ransac_th,
+        "ransac_seeds": ransac_seeds,
         "correct_threshold_px": CORRECT_PX,
         "random_weights": random_weights,
         "device": "cuda" if torch.cuda.is_available() else "cpu",
@@ -543,6 +583,12 @@ def main(argv: list[str] | None = None) -> Path:
     )
     parser.add_argument("--ransac_th", type=float, default=2.0, help="inlier threshold, px")
     parser.add_argument(
+        "--ransac_seeds",
+        type=int,
+        default=RANSAC_SEEDS,
+        help="seeds of the robust estimator's sampling; its AUC is their mean",
+    )
+    parser.add_argument(
         "--random_weights",
         action="store_true",
         help="learned presets untrained (their initialisation): tests and baselines",
@@ -570,6 +616,7 @@ def main(argv: list[str] | None = None) -> Path:
         seed=args.seed,
         estimator=args.estimator,
         ransac_th=args.ransac_th,
+        ransac_seeds=args.ransac_seeds,
         random_weights=args.random_weights,
         full_depth=args.full_depth,
         command=shlex.join(["python", "-m", "mambaglue_loc.eval.homography", *raw]),
