@@ -12,7 +12,7 @@ from mambaglue_loc.models import MambaGlue
 from mambaglue_loc.presets import CONFIG_DIR
 from mambaglue_loc.train.data import CachedPairs, cache_paths, discover_photos
 from mambaglue_loc.train.ground_truth import IGNORE, UNMATCHABLE, matches_from_homography
-from mambaglue_loc.train.losses import confidence_loss, ranking_auc
+from mambaglue_loc.train.losses import assignment_nll, confidence_loss, ranking_auc
 from mambaglue_loc.train.trainer import load_conf, train
 
 
@@ -169,3 +169,24 @@ def test_tiny_training_lowers_the_loss_and_resumes(tmp_path: Path):
     too_many = conf | {"stages": [conf["stages"][0] | {"train_pairs": 5}]}
     with pytest.raises(ValueError, match="asks for 5 training pairs; the homography cache holds 4"):
         train(too_many, tmp_path / "too_many")
+
+    # Fine-tuning: init_weights starts from trained weights; at lr 0 they come out unchanged,
+    # where the same stage without them starts from the initialisation.
+    still = [conf["stages"][0] | {"steps": 1, "lr": 0.0}]
+    tuned = train(conf | {"stages": still, "init_weights": str(weights)}, tmp_path / "tuned")
+    fresh = train(conf | {"stages": still}, tmp_path / "fresh")
+    trained = torch.load(weights, weights_only=True)["model"]
+    for path, same in ((tuned, True), (fresh, False)):
+        state = torch.load(path, weights_only=True)["model"]
+        assert all(torch.equal(trained[k], state[k]) for k in trained) == same
+
+
+def test_unmatchable_weight_scales_only_the_unmatchable_terms():
+    torch.manual_seed(0)
+    log_assignment = torch.log_softmax(torch.randn(1, 4, 5).flatten(1), 1).view(1, 4, 5)
+    gt0, gt1 = torch.tensor([[0, -1, -2]]), torch.tensor([[0, -1, -1, -2]])
+    half, half_parts = assignment_nll(log_assignment, gt0, gt1)
+    double, double_parts = assignment_nll(log_assignment, gt0, gt1, unmatchable_weight=2.0)
+    assert torch.allclose(double_parts["nll_pos"], half_parts["nll_pos"])
+    assert torch.allclose(double_parts["nll_neg"], 4 * half_parts["nll_neg"])
+    assert torch.allclose(double - half, 3 * half_parts["nll_neg"])

@@ -22,10 +22,13 @@ def _masked_mean(values: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
 
 
 def assignment_nll(
-    log_assignment: torch.Tensor, gt_matches0: torch.Tensor, gt_matches1: torch.Tensor
+    log_assignment: torch.Tensor,
+    gt_matches0: torch.Tensor,
+    gt_matches1: torch.Tensor,
+    unmatchable_weight: float = 0.5,
 ) -> tuple[torch.Tensor, dict]:
     """Per-pair NLL of one layer's B x (M+1) x (N+1) log assignment. gt: index, -1 = unmatchable,
-    -2 = ignored."""
+    -2 = ignored. Each image's unmatchable term weighs `unmatchable_weight` (LightGlue: 1/2)."""
     m, n = log_assignment.shape[1] - 1, log_assignment.shape[2] - 1
     positive0 = gt_matches0 >= 0
     matched = log_assignment[:, :m, :n].gather(2, gt_matches0.clamp(min=0)[..., None])[..., 0]
@@ -34,14 +37,16 @@ def assignment_nll(
     unmatchable1 = (gt_matches1 == -1).float()
     nll_neg0 = -_masked_mean(log_assignment[:, :m, -1], unmatchable0)
     nll_neg1 = -_masked_mean(log_assignment[:, -1, :n], unmatchable1)
-    nll = nll_pos + 0.5 * (nll_neg0 + nll_neg1)
-    return nll, {"nll_pos": nll_pos.detach(), "nll_neg": (0.5 * (nll_neg0 + nll_neg1)).detach()}
+    nll_neg = unmatchable_weight * (nll_neg0 + nll_neg1)
+    return nll_pos + nll_neg, {"nll_pos": nll_pos.detach(), "nll_neg": nll_neg.detach()}
 
 
-def matching_loss(outputs: dict, batch: dict) -> tuple[torch.Tensor, dict]:
+def matching_loss(
+    outputs: dict, batch: dict, unmatchable_weight: float = 0.5
+) -> tuple[torch.Tensor, dict]:
     """Stage 1: the NLL averaged over all layers."""
     per_layer = [
-        assignment_nll(la, batch["gt_matches0"], batch["gt_matches1"])
+        assignment_nll(la, batch["gt_matches0"], batch["gt_matches1"], unmatchable_weight)
         for la in outputs["log_assignments"]
     ]
     loss = torch.stack([nll for nll, _ in per_layer]).mean(0).mean()

@@ -6,6 +6,7 @@ A run is a list of stages (`matching` on homographies, `matching` on rendered sc
 `confidence` with everything else frozen). The batch at global step s is a pure function of
 the seed and s, so a resumed run sees exactly the pairs an uninterrupted one would, and the
 MambaGlue and LightGlue runs of the same data conf see the same pairs in the same order.
+`init_weights` (a shipped name or a path) starts a run from trained weights: fine-tuning.
 """
 
 from __future__ import annotations
@@ -279,6 +280,9 @@ def train(
         logger.info("Resuming %s at step %d", output, step)
     elif resume:
         logger.info("No checkpoint in %s: starting from scratch", output)
+    if step == 0 and conf.get("init_weights"):  # fine-tuning: trained weights, not the init
+        model.load_weights(conf["init_weights"])
+        logger.info("Starting from the weights %s", conf["init_weights"])
     with open(output / "conf.yaml", "w") as f:
         yaml.safe_dump(conf, f, sort_keys=False)
     log = MetricsLog(output, step if resume else None)
