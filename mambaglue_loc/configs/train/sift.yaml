@@ -90,26 +90,6 @@ stages:
     batch_size: 4
     lr: 1.0e-3
     warmup: 0
-  # 77% of the wrong matches paired points with no true partner (docs/model_card.md): the
-  # unmatchable terms weigh 2 per image instead of 1/2 for 600 steps, then the heads follow.
-  - name: matching_dustbin
-    loss: matching
-    loss_options: {unmatchable_weight: 2.0}
-    data: homography
-    train_pairs: 2000
-    steps: 600
-    batch_size: 4
-    lr: 1.0e-4
-    warmup: 0
-  - name: confidence_3
-    loss: confidence
-    loss_options: {change_weight: 10.0}
-    data: homography
-    train_pairs: 2000
-    steps: 600
-    batch_size: 4
-    lr: 1.0e-3
-    warmup: 0
 validate_every: 150
 checkpoint_every: 50
 precision: bf16
