@@ -206,12 +206,16 @@ def pair_metrics(
     }
 
 
+def seed_aucs(errors: np.ndarray, thresholds: tuple[float, ...]) -> np.ndarray:
+    """`error_auc` of each seed's column of pairs x seeds corner errors: seeds x thresholds."""
+    return np.array([error_auc(errors[:, s], thresholds) for s in range(errors.shape[1])])
+
+
 def seed_mean_auc(errors: np.ndarray, thresholds: tuple[float, ...]) -> list[float]:
-    """`error_auc` of pairs x seeds corner errors: one AUC per seed, then their mean. A robust
-    estimate moves with its random sampling (on 500 night pairs, AUC@5px 14.8 to 16.6 over
-    eight seeds on the same matches), so one seed cannot resolve a point."""
-    per_seed = [error_auc(errors[:, s], thresholds) for s in range(errors.shape[1])]
-    return np.mean(per_seed, 0).tolist()
+    """The mean over seeds of `seed_aucs`. A robust estimate moves with its random sampling (on
+    500 night pairs, AUC@5px 14.8 to 16.6 over eight seeds on the same matches), so one seed
+    cannot resolve a point."""
+    return seed_aucs(errors, thresholds).mean(0).tolist()
 
 
 def summarize(records: list[dict]) -> dict:
@@ -222,18 +226,17 @@ def summarize(records: list[dict]) -> dict:
         "matches": float(np.mean([r["matches"] for r in records])),
         "ms_per_pair": 1000 * float(np.mean([r["seconds"] for r in records])),
     }
-    robust = np.array([r["robust_errors"] for r in records], np.float64)
+    robust = seed_aucs(np.array([r["robust_errors"] for r in records], np.float64), AUC_PX)
     aucs = {
-        "robust": seed_mean_auc(robust, AUC_PX),
+        "robust": robust.mean(0),
         "dlt": error_auc([r["dlt_error"] for r in records], AUC_PX),
     }
     for est, values in aucs.items():
         for t, a in zip(AUC_PX, values, strict=True):
-            out[f"{est}_auc@{t:g}px"] = 100 * a
-    t = max(AUC_PX)
-    out[f"robust_auc@{t:g}px_by_seed"] = [
-        100 * error_auc(robust[:, s], (t,))[0] for s in range(robust.shape[1])
-    ]
+            out[f"{est}_auc@{t:g}px"] = 100 * float(a)
+    out[f"robust_auc@{max(AUC_PX):g}px_by_seed"] = (
+        100 * robust[:, AUC_PX.index(max(AUC_PX))]
+    ).tolist()
     stops = [r["stop"] for r in records if r.get("stop") is not None]
     out["layers"] = float(np.mean(stops)) if stops else None
     return out
