@@ -90,6 +90,35 @@ stages:
     batch_size: 4
     lr: 1.0e-3
     warmup: 0
+  # From the wrong matches (77% are points with no true partner, docs/model_card.md): the
+  # unmatchable terms weigh 2 per image instead of 1/2, on the first 2,000 homography pairs and
+  # then the scenes, and the heads are retrained for the new matching layers.
+  - name: matching_dustbin
+    loss: matching
+    loss_options: {unmatchable_weight: 2.0}
+    data: homography
+    train_pairs: 2000
+    steps: 600
+    batch_size: 4
+    lr: 1.0e-4
+    warmup: 0
+  - name: scenes_3
+    loss: matching
+    loss_options: {unmatchable_weight: 2.0}
+    data: scenes
+    steps: 150
+    batch_size: 4
+    lr: 1.0e-4
+    warmup: 0
+  - name: confidence_3
+    loss: confidence
+    loss_options: {change_weight: 10.0}
+    data: homography
+    train_pairs: 2000
+    steps: 600
+    batch_size: 4
+    lr: 1.0e-3
+    warmup: 0
 validate_every: 150
 checkpoint_every: 50
 precision: bf16
