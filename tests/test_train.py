@@ -1,6 +1,10 @@
 """Training: ground truth labels, a tiny run that lowers the loss, checkpoints and resume."""
 
+import json
 import math
+import os
+import subprocess
+import sys
 from pathlib import Path
 
 import cv2
@@ -9,6 +13,7 @@ import pytest
 import torch
 
 from mambaglue_loc.models import MambaGlue
+from mambaglue_loc.models.mambaglue import PRESETS
 from mambaglue_loc.presets import CONFIG_DIR
 from mambaglue_loc.train.data import CachedPairs, cache_paths, discover_photos
 from mambaglue_loc.train.ground_truth import IGNORE, UNMATCHABLE, matches_from_homography
@@ -190,3 +195,58 @@ def test_unmatchable_weight_scales_only_the_unmatchable_terms():
     assert torch.allclose(double_parts["nll_pos"], half_parts["nll_pos"])
     assert torch.allclose(double_parts["nll_neg"], 4 * half_parts["nll_neg"])
     assert torch.allclose(double - half, 3 * half_parts["nll_neg"])
+
+
+def test_gpu_script_packs_photos_and_trains_both_presets_the_same_steps(tmp_path: Path):
+    """scripts/train_on_gpu.py on the CPU, as the GPU machine runs it: without pycolmap, from
+    a bundle of photos that keeps their splits, both presets for the same steps."""
+    photos = write_photos(tmp_path / "photos", count=12)
+    tiny = [
+        f"cache_dir={tmp_path / 'cache'}",
+        "data.homography.val_percent=34",
+        "data.homography.min_photo_keypoints=50",
+        "data.homography.max_keypoints=64",
+        "data.homography.min_matches=4",
+        "data.homography.train_pairs=4",
+        "data.homography.val_pairs=2",
+        "model.descriptor_dim=32",
+        "model.num_heads=2",
+        "model.n_layers=2",
+        "init_weights=",  # the shipped weights do not fit this tiny model
+        "stages.0.batch_size=2",
+        "stages.1.data=homography",  # rendering scenes takes longer than this test should
+        "stages.1.batch_size=2",
+        "stages.1.steps=1",
+        "stages.2.batch_size=2",
+        "stages.2.steps=2",
+        "precision=fp32",
+    ]
+    script = Path(__file__).parents[1] / "scripts" / "train_on_gpu.py"
+    blocker = tmp_path / "blocker"  # the GPU machine has no pycolmap: make sure none is needed
+    (blocker / "pycolmap").mkdir(parents=True)
+    (blocker / "pycolmap" / "__init__.py").write_text("raise ImportError('no pycolmap here')")
+    env = os.environ | {"PYTHONPATH": os.pathsep.join([str(blocker), str(script.parents[1])])}
+    bundle = tmp_path / "bundle"
+    subprocess.run(
+        [sys.executable, str(script), "pack", "--output", str(bundle), "--set",
+         f"data.homography.photo_dirs=[{photos}]", *tiny],
+        check=True, env=env,
+    )  # fmt: skip
+    for split in ("train", "val"):  # same photos, same splits
+        names = [p.name for p in discover_photos([photos], split, 34)]
+        assert [p.name for p in discover_photos([bundle / "photos"], split, 34)] == names
+    output = tmp_path / "out"
+    subprocess.run(
+        [sys.executable, str(script), "run", "--bundle", str(bundle), "--minutes", "0.75",
+         "--margin_seconds", "5", "--output", str(output), "--set", *tiny],
+        check=True, env=env, timeout=300,
+    )  # fmt: skip
+    report = json.loads((output / "run.json").read_text())
+    assert report["steps"]["mambaglue"] == report["steps"]["lightglue"] >= 1 + 1 + 2
+    for preset in ("mambaglue", "lightglue"):
+        # loads into its own preset (a file of the other one does not fit: its mixer differs)
+        PRESETS[preset](input_dim=128, descriptor_dim=32, num_heads=2, n_layers=2,
+                        weights=str(output / f"{preset}_sift.pth"))  # fmt: skip
+        assert (output / f"{preset}_curves.png").stat().st_size > 0
+        rows = (output / f"{preset}_metrics.csv").read_text().splitlines()
+        assert any(",gpu_confidence,val," in r for r in rows)

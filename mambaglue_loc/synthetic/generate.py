@@ -18,7 +18,6 @@ from pathlib import Path
 
 import cv2
 import numpy as np
-import pycolmap
 from tqdm import tqdm
 
 from .render import default_render_conf, intrinsics, render_view, view_is_valid
@@ -100,6 +99,8 @@ def _atomic_npy(path: Path, array: np.ndarray) -> None:
 
 
 def _quat_wxyz(R: np.ndarray) -> np.ndarray:
+    import pycolmap  # here, not at the top: rendering training pairs needs no pycolmap
+
     xyzw = pycolmap.Rotation3d(R).quat
     return np.array([xyzw[3], xyzw[0], xyzw[1], xyzw[2]])
 
@@ -159,6 +160,8 @@ def _pose_line(name: str, R: np.ndarray, t: np.ndarray) -> str:
 
 def _write_model(path: Path, cameras: list[tuple[str, np.ndarray, np.ndarray]], conf) -> None:
     """COLMAP binary model of the database images: one shared camera, poses, no points."""
+    import pycolmap  # here, not at the top: rendering training pairs needs no pycolmap
+
     f, w, h = conf["focal"], conf["width"], conf["height"]
     rec = pycolmap.Reconstruction()
     camera = pycolmap.Camera(
