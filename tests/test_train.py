@@ -40,21 +40,27 @@ def write_photos(folder: Path, count: int = 6) -> Path:
     return folder
 
 
+# Four homography pairs of 64 keypoints, and a model of 2 layers of width 32.
+TINY_DATA_AND_MODEL = [
+    "data.homography.val_percent=34",
+    "data.homography.min_photo_keypoints=50",
+    "data.homography.max_keypoints=64",
+    "data.homography.min_matches=4",
+    "data.homography.train_pairs=4",
+    "data.homography.val_pairs=2",
+    "model.descriptor_dim=32",
+    "model.num_heads=2",
+    "model.n_layers=2",
+]
+
+
 def tiny_conf(tmp_path: Path, steps: int = 12) -> dict:
     photos = write_photos(tmp_path / "photos")
     overrides = [
         f"cache_dir={tmp_path / 'cache'}",
         "cache_shards=1",
         f"data.homography.photo_dirs=[{photos}]",
-        "data.homography.val_percent=34",
-        "data.homography.min_photo_keypoints=50",
-        "data.homography.max_keypoints=64",
-        "data.homography.min_matches=4",
-        "data.homography.train_pairs=4",
-        "data.homography.val_pairs=2",
-        "model.descriptor_dim=32",
-        "model.num_heads=2",
-        "model.n_layers=2",
+        *TINY_DATA_AND_MODEL,
         f"stages.0.steps={steps}",
         "stages.0.train_pairs=4",
         "stages.0.warmup=0",
@@ -203,15 +209,7 @@ def test_gpu_script_packs_photos_and_trains_both_presets_the_same_steps(tmp_path
     photos = write_photos(tmp_path / "photos", count=12)
     tiny = [
         f"cache_dir={tmp_path / 'cache'}",
-        "data.homography.val_percent=34",
-        "data.homography.min_photo_keypoints=50",
-        "data.homography.max_keypoints=64",
-        "data.homography.min_matches=4",
-        "data.homography.train_pairs=4",
-        "data.homography.val_pairs=2",
-        "model.descriptor_dim=32",
-        "model.num_heads=2",
-        "model.n_layers=2",
+        *TINY_DATA_AND_MODEL,
         "init_weights=",  # the shipped weights do not fit this tiny model
         "stages.0.batch_size=2",
         "stages.1.data=homography",  # rendering scenes takes longer than this test should
