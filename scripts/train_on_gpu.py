@@ -134,33 +134,34 @@ def run(
             f"{minutes} minutes leave no time to train: the caches took "
             f"{report['cache_seconds']} s and a step costs {report['seconds_per_step']} s"
         )
+    for conf in confs.values():
+        stage = conf["stages"][0]
+        stage["steps"], stage["warmup"] = steps, min(stage.get("warmup", 0), steps // 2)
     report["first_stage_steps"] = steps
+    report["conf"] = first  # the other preset's differs in model.preset and init_weights
     logger.info("First stage: %d steps (%s s per step)", steps, report["seconds_per_step"])
     output.mkdir(parents=True, exist_ok=True)
     report["steps"], report["train_seconds"] = {}, {}
     for preset, conf in confs.items():
-        conf["stages"][0]["steps"] = steps
-        conf["stages"][0]["warmup"] = min(conf["stages"][0].get("warmup", 0), steps // 2)
         run_dir = work / f"{preset}_sift"
         shutil.rmtree(run_dir, ignore_errors=True)
         begun = time.monotonic()
         still_to_run = sum(t for p, t in timing.items() if p not in report["steps"])
         allotted = timing[preset] / still_to_run * (deadline - begun - margin / 2)
         weights = train(conf, run_dir, device=device, max_minutes=max(allotted, 6) / 60)
+        checkpoint = torch.load(run_dir / "checkpoint.pth", weights_only=False)
         if weights is None:  # out of time: the weights of the last checkpoint
-            checkpoint = torch.load(run_dir / "checkpoint.pth", weights_only=False)
             model = build_model(conf["model"])
             model.load_state_dict(checkpoint["model"])
             weights = export_weights(model, run_dir / "weights.pth")
-        checkpoint = torch.load(run_dir / "checkpoint.pth", weights_only=False)
         report["steps"][preset] = checkpoint["step"]
         report["train_seconds"][preset] = round(time.monotonic() - begun, 1)
         shutil.copy(weights, output / f"{preset}_sift.pth")
         shutil.copy(run_dir / "metrics.csv", output / f"{preset}_metrics.csv")
         shutil.copy(run_dir / "curves.png", output / f"{preset}_curves.png")
-    report["conf"] = confs[PRESETS[0]]  # the other differs in preset and init_weights
-    report["total_seconds"] = round(time.monotonic() - started, 1)
-    (output / "run.json").write_text(json.dumps(report, indent=2))
+        report["total_seconds"] = round(time.monotonic() - started, 1)
+        # after each preset, so that a call cut short still says what its files are
+        (output / "run.json").write_text(json.dumps(report, indent=2))
     logger.info("Done: %s", report)
     return report
 
