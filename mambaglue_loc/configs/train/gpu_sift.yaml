@@ -2,12 +2,13 @@
 #   python scripts/train_on_gpu.py run --bundle gpu_bundle --minutes 9 --output $OUT
 # The script sets model.preset and init_weights (the shipped file of that preset) and scales
 # the first stage's steps to the time the call has left; both presets run the same steps.
-# Batches of 32 (the CPU runs used 4): on a GPU a step costs about the same up to far larger
-# batches, so the time goes into samples, not steps.
+# Batches of 32 (the CPU runs used 4): a model this small should leave a GPU bound by kernel
+# launches, so a larger batch should cost little more per step. Not measured yet: the
+# script's timing steps measure what a step costs.
 base: sift.yaml
 data:
   homography:
-    train_pairs: 8000  # the caches are built in the call: about 4 minutes on 16 cores
+    train_pairs: 8000  # built in the call: ~4 min on 16 cores at the 0.5 s/pair/core seen here
 stages:
   - name: gpu_matching
     loss: matching
