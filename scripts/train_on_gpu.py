@@ -36,6 +36,7 @@ from pathlib import Path
 import cv2
 import torch
 
+from mambaglue_loc.io import atomic_output, write_text_atomic
 from mambaglue_loc.presets import CONFIG_DIR
 from mambaglue_loc.train.data import (
     PhotoCache,
@@ -63,19 +64,23 @@ def pack(conf: dict, output: Path) -> Path:
     tmp = output.with_name(output.name + ".partial")
     shutil.rmtree(tmp, ignore_errors=True)
     count = 0
-    for split in ("train", "val"):
-        photos = PhotoCache(
-            discover_photos(data["photo_dirs"], split, data["val_percent"]), data["max_side"]
-        )
-        for i in textured_photos(photos, extractor, data["min_photo_keypoints"]):
-            target = tmp / "photos" / str(photos.paths[i]).lstrip("/")
-            target.parent.mkdir(parents=True, exist_ok=True)
-            image = cv2.cvtColor(photos[i], cv2.COLOR_RGB2BGR)
-            ok, encoded = cv2.imencode(".jpg", image, [cv2.IMWRITE_JPEG_QUALITY, 90])
-            if not ok:
-                raise OSError(f"Cannot encode training photo {photos.paths[i]}")
-            target.write_bytes(encoded.tobytes())
-            count += 1
+    try:
+        for split in ("train", "val"):
+            photos = PhotoCache(
+                discover_photos(data["photo_dirs"], split, data["val_percent"]), data["max_side"]
+            )
+            for i in textured_photos(photos, extractor, data["min_photo_keypoints"]):
+                target = tmp / "photos" / str(photos.paths[i]).lstrip("/")
+                target.parent.mkdir(parents=True, exist_ok=True)
+                image = cv2.cvtColor(photos[i], cv2.COLOR_RGB2BGR)
+                ok, encoded = cv2.imencode(".jpg", image, [cv2.IMWRITE_JPEG_QUALITY, 90])
+                if not ok:
+                    raise OSError(f"Cannot encode training photo {photos.paths[i]}")
+                target.write_bytes(encoded.tobytes())
+                count += 1
+    except BaseException:  # no half-packed bundle left behind
+        shutil.rmtree(tmp, ignore_errors=True)
+        raise
     shutil.rmtree(output, ignore_errors=True)
     os.replace(tmp, output)
     size = sum(p.stat().st_size for p in output.rglob("*") if p.is_file())
@@ -156,12 +161,16 @@ def run(
             weights = export_weights(model, run_dir / "weights.pth")
         report["steps"][preset] = checkpoint["step"]
         report["train_seconds"][preset] = round(time.monotonic() - begun, 1)
-        shutil.copy(weights, output / f"{preset}_sift.pth")
-        shutil.copy(run_dir / "metrics.csv", output / f"{preset}_metrics.csv")
-        shutil.copy(run_dir / "curves.png", output / f"{preset}_curves.png")
+        for source, name in (
+            (weights, f"{preset}_sift.pth"),
+            (run_dir / "metrics.csv", f"{preset}_metrics.csv"),
+            (run_dir / "curves.png", f"{preset}_curves.png"),
+        ):  # whole or absent, should the call be cut short mid-copy
+            with atomic_output(output / name) as tmp:
+                shutil.copy(source, tmp)
         report["total_seconds"] = round(time.monotonic() - started, 1)
         # after each preset, so that a call cut short still says what its files are
-        (output / "run.json").write_text(json.dumps(report, indent=2))
+        write_text_atomic(output / "run.json", json.dumps(report, indent=2))
     logger.info("Done: %s", report)
     return report
 
