@@ -119,6 +119,87 @@ stages:
     batch_size: 4
     lr: 1.0e-3
     warmup: 0
+  # The CPU probes (docs/model_card.md, *What would make them better*): the unmatchable terms
+  # keep weight 2 and the homography stages see more distinct pairs each time, 3,080, 5,000,
+  # then 6,500; every stage at lr 1e-4 without warm-up. They ran at fp32 (an AVX2-only CPU).
+  - name: matching_3k
+    loss: matching
+    loss_options: {unmatchable_weight: 2.0}
+    data: homography
+    train_pairs: 3080
+    steps: 1600
+    batch_size: 4
+    lr: 1.0e-4
+    warmup: 0
+  - name: scenes_4
+    loss: matching
+    loss_options: {unmatchable_weight: 2.0}
+    data: scenes
+    steps: 150
+    batch_size: 4
+    lr: 1.0e-4
+    warmup: 0
+  - name: confidence_4
+    loss: confidence
+    loss_options: {change_weight: 10.0}
+    data: homography
+    train_pairs: 3080
+    steps: 450
+    batch_size: 4
+    lr: 1.0e-3
+    warmup: 0
+  - name: matching_5k
+    loss: matching
+    loss_options: {unmatchable_weight: 2.0}
+    data: homography
+    train_pairs: 5000
+    steps: 2000
+    batch_size: 4
+    lr: 1.0e-4
+    warmup: 0
+  - name: scenes_5
+    loss: matching
+    loss_options: {unmatchable_weight: 2.0}
+    data: scenes
+    steps: 150
+    batch_size: 4
+    lr: 1.0e-4
+    warmup: 0
+  - name: confidence_5
+    loss: confidence
+    loss_options: {change_weight: 10.0}
+    data: homography
+    train_pairs: 5000
+    steps: 300
+    batch_size: 4
+    lr: 1.0e-3
+    warmup: 0
+  - name: matching_6k
+    loss: matching
+    loss_options: {unmatchable_weight: 2.0}
+    data: homography
+    train_pairs: 6500
+    steps: 900
+    batch_size: 4
+    lr: 1.0e-4
+    warmup: 0
+  - name: scenes_6
+    loss: matching
+    loss_options: {unmatchable_weight: 2.0}
+    data: scenes
+    steps: 100
+    batch_size: 4
+    lr: 1.0e-4
+    warmup: 0
+  - name: confidence_6
+    loss: confidence
+    loss_options: {change_weight: 10.0}
+    data: homography
+    train_pairs: 6500
+    steps: 200
+    batch_size: 4
+    lr: 1.0e-3
+    warmup: 0
 validate_every: 150
 checkpoint_every: 50
 precision: bf16
