@@ -200,8 +200,8 @@ stages:
     batch_size: 4
     lr: 1.0e-3
     warmup: 0
-  # Stages 19-21: on 8,500 pairs, each stage with a short warm-up (a fresh AdamW without one
-  # bumped the validation loss for 300-400 steps).
+  # Stages 19-21: on 8,500 pairs, each stage with a short warm-up, tried against the rise of
+  # the validation loss after each fresh AdamW (it did not remove it: docs/model_card.md).
   - name: matching_8k
     loss: matching
     loss_options: {unmatchable_weight: 2.0}
