@@ -121,7 +121,7 @@ stages:
     warmup: 0
   # The CPU probes (docs/model_card.md, *What would make them better*): the unmatchable terms
   # keep weight 2 and the homography stages see more distinct pairs each time, 3,080, 5,000,
-  # then 6,500 (and 8,500 below); at lr 1e-4. They ran at fp32 (an AVX2-only CPU).
+  # then 6,500 (and 8,500 and 11,500 below); at lr 1e-4. They ran at fp32 (an AVX2-only CPU).
   - name: matching_3k
     loss: matching
     loss_options: {unmatchable_weight: 2.0}
@@ -224,6 +224,33 @@ stages:
     loss_options: {change_weight: 10.0}
     data: homography
     train_pairs: 8500
+    steps: 250
+    batch_size: 4
+    lr: 1.0e-3
+    warmup: 20
+  # Stages 22-24: the same three on 11,500 pairs (the fifth CPU probe, docs/model_card.md).
+  - name: matching_11k
+    loss: matching
+    loss_options: {unmatchable_weight: 2.0}
+    data: homography
+    train_pairs: 11500
+    steps: 2400
+    batch_size: 4
+    lr: 1.0e-4
+    warmup: 50
+  - name: scenes_8
+    loss: matching
+    loss_options: {unmatchable_weight: 2.0}
+    data: scenes
+    steps: 150
+    batch_size: 4
+    lr: 1.0e-4
+    warmup: 20
+  - name: confidence_8
+    loss: confidence
+    loss_options: {change_weight: 10.0}
+    data: homography
+    train_pairs: 11500
     steps: 250
     batch_size: 4
     lr: 1.0e-3
