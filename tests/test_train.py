@@ -68,6 +68,7 @@ def tiny_conf(tmp_path: Path, steps: int = 12) -> dict:
         "stages.1.data=homography",
         "stages.1.steps=2",
         "stages.5.steps=3",
+        "stages.5.train_pairs=4",
         "validate_every=100",
         "checkpoint_every=4",
         "log_every=1",

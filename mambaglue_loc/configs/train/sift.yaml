@@ -24,7 +24,7 @@ data:
     negative_threshold: 5.0
     max_orientation_error: 30.0  # degrees; orientation-inconsistent matches are ignored
     min_matches: 16
-    train_pairs: 10000
+    train_pairs: 11500  # the cache; each homography stage names how many of its first pairs it sees
     val_pairs: 96
   scenes:
     scene_seeds: [101, 102, 103, 104, 105, 106, 107, 108]
@@ -44,7 +44,7 @@ stages:
   - name: matching
     loss: matching
     data: homography
-    train_pairs: 2000  # the first 2,000 pairs; the stages after it see all of them
+    train_pairs: 2000
     steps: 1800
     batch_size: 4
     lr: 3.0e-4
@@ -69,6 +69,7 @@ stages:
   - name: matching_10k
     loss: matching
     data: homography
+    train_pairs: 10000
     steps: 2100
     batch_size: 4
     lr: 2.0e-4
@@ -86,6 +87,7 @@ stages:
     loss: confidence
     loss_options: {change_weight: 10.0}
     data: homography
+    train_pairs: 10000
     steps: 1200
     batch_size: 4
     lr: 1.0e-3
