@@ -257,8 +257,9 @@ stages:
     batch_size: 4
     lr: 1.0e-3
     warmup: 20
-  # Stages 25-27: the unmatchable terms weighted 4 per image, on the first 3,000 pairs (the sixth
-  # CPU probe, docs/model_card.md): a move towards the dustbin, as stages 7-9 were.
+  # Stages 25-26: the unmatchable terms weighted 4 per image, on the first 3,000 pairs (the sixth
+  # CPU probe, docs/model_card.md): a move towards the dustbin, as stages 7-9 were. No scene
+  # stage after it: at weight 4 or 2 it cost homography AUC and precision (the seventh probe).
   - name: matching_w4
     loss: matching
     loss_options: {unmatchable_weight: 4.0}
@@ -268,14 +269,6 @@ stages:
     batch_size: 4
     lr: 1.0e-4
     warmup: 50
-  - name: scenes_9
-    loss: matching
-    loss_options: {unmatchable_weight: 4.0}
-    data: scenes
-    steps: 150
-    batch_size: 4
-    lr: 1.0e-4
-    warmup: 20
   - name: confidence_9
     loss: confidence
     loss_options: {change_weight: 10.0}
