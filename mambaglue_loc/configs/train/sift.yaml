@@ -259,7 +259,7 @@ stages:
     warmup: 20
   # Stages 25-26: the unmatchable terms weighted 4 per image, on the first 3,000 pairs (the sixth
   # CPU probe, docs/model_card.md): a move towards the dustbin, as stages 7-9 were. No scene
-  # stage after it: at weight 4 or 2 it cost homography AUC and precision (the seventh probe).
+  # stage after it: at weight 4 it cost homography AUC, at weight 2 precision (the seventh probe).
   - name: matching_w4
     loss: matching
     loss_options: {unmatchable_weight: 4.0}
