@@ -278,6 +278,45 @@ stages:
     batch_size: 4
     lr: 1.0e-3
     warmup: 20
+  # Stages 27-30: the same weight 4 on the first 6,000 pairs, 2,400 steps and then 1,500 more at
+  # half the learning rate, each followed by a confidence stage (the eighth and ninth CPU probes,
+  # docs/training_log.md): about a point more precision for as many correct matches.
+  - name: matching_w4_6k
+    loss: matching
+    loss_options: {unmatchable_weight: 4.0}
+    data: homography
+    train_pairs: 6000
+    steps: 2400
+    batch_size: 4
+    lr: 1.0e-4
+    warmup: 50
+  - name: confidence_10
+    loss: confidence
+    loss_options: {change_weight: 10.0}
+    data: homography
+    train_pairs: 6000
+    steps: 250
+    batch_size: 4
+    lr: 1.0e-3
+    warmup: 20
+  - name: matching_w4_6k_b
+    loss: matching
+    loss_options: {unmatchable_weight: 4.0}
+    data: homography
+    train_pairs: 6000
+    steps: 1500
+    batch_size: 4
+    lr: 5.0e-5
+    warmup: 50
+  - name: confidence_11
+    loss: confidence
+    loss_options: {change_weight: 10.0}
+    data: homography
+    train_pairs: 6000
+    steps: 250
+    batch_size: 4
+    lr: 1.0e-3
+    warmup: 20
 validate_every: 150
 checkpoint_every: 50
 precision: bf16
