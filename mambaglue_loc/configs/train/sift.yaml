@@ -65,7 +65,7 @@ stages:
     lr: 1.0e-3
     warmup: 0
   # The first three stages are the previous weights' whole run; these three continue it on
-  # 10,000 distinct homography pairs (the 2,000 were being memorised: docs/model_card.md).
+  # 10,000 distinct homography pairs (the 2,000 were being memorised: docs/training_log.md).
   - name: matching_10k
     loss: matching
     data: homography
@@ -82,7 +82,7 @@ stages:
     lr: 1.0e-4
     warmup: 0
   # The heads of `confidence` call every point final (ranking AUC 0.55): the points whose
-  # match still changes (about 2%) weigh 10x here, over 1,200 steps (docs/model_card.md).
+  # match still changes (about 2%) weigh 10x here, over 1,200 steps (docs/training_log.md).
   - name: confidence_2
     loss: confidence
     loss_options: {change_weight: 10.0}
@@ -92,7 +92,7 @@ stages:
     batch_size: 4
     lr: 1.0e-3
     warmup: 0
-  # From the wrong matches (77% are points with no true partner, docs/model_card.md): the
+  # From the wrong matches (77% are points with no true partner, docs/training_log.md): the
   # unmatchable terms weigh 2 per image instead of 1/2, on the first 2,000 homography pairs and
   # then the scenes, and the heads are retrained for the new matching layers.
   - name: matching_dustbin
@@ -121,7 +121,7 @@ stages:
     batch_size: 4
     lr: 1.0e-3
     warmup: 0
-  # The CPU probes (docs/model_card.md, *What would make them better*): the unmatchable terms
+  # The CPU probes (docs/training_log.md): the unmatchable terms
   # keep weight 2 and the homography stages see more distinct pairs each time, 3,080, 5,000,
   # then 6,500 (and 8,500 and 11,500 below); at lr 1e-4. They ran at fp32 (an AVX2-only CPU).
   - name: matching_3k
@@ -203,7 +203,7 @@ stages:
     lr: 1.0e-3
     warmup: 0
   # Stages 19-21: on 8,500 pairs, each stage with a short warm-up, tried against the rise of
-  # the validation loss after each fresh AdamW (it did not remove it: docs/model_card.md).
+  # the validation loss after each fresh AdamW (it did not remove it: docs/training_log.md).
   - name: matching_8k
     loss: matching
     loss_options: {unmatchable_weight: 2.0}
@@ -230,7 +230,7 @@ stages:
     batch_size: 4
     lr: 1.0e-3
     warmup: 20
-  # Stages 22-24: the same three on 11,500 pairs (the fifth CPU probe, docs/model_card.md).
+  # Stages 22-24: the same three on 11,500 pairs (the fifth CPU probe, docs/training_log.md).
   - name: matching_11k
     loss: matching
     loss_options: {unmatchable_weight: 2.0}
@@ -258,7 +258,7 @@ stages:
     lr: 1.0e-3
     warmup: 20
   # Stages 25-26: the unmatchable terms weighted 4 per image, on the first 3,000 pairs (the sixth
-  # CPU probe, docs/model_card.md): a move towards the dustbin, as stages 7-9 were. No scene
+  # CPU probe, docs/training_log.md): a move towards the dustbin, as stages 7-9 were. No scene
   # stage after it: at weight 4 it cost homography AUC, at weight 2 precision (the seventh probe).
   - name: matching_w4
     loss: matching
