@@ -121,9 +121,9 @@ stages:
     batch_size: 4
     lr: 1.0e-3
     warmup: 0
-  # The CPU probes (docs/training_log.md): the unmatchable terms
-  # keep weight 2 and the homography stages see more distinct pairs each time, 3,080, 5,000,
-  # then 6,500 (and 8,500 and 11,500 below); at lr 1e-4. They ran at fp32 (an AVX2-only CPU).
+  # The CPU probes (docs/training_log.md): the unmatchable terms keep weight 2 and the
+  # homography stages see more distinct pairs each time, 3,080, 5,000, then 6,500 (and 8,500
+  # and 11,500 below); at lr 1e-4. They ran at fp32 (an AVX2-only CPU).
   - name: matching_3k
     loss: matching
     loss_options: {unmatchable_weight: 2.0}
