@@ -18,7 +18,7 @@ from mambaglue_loc.presets import CONFIG_DIR
 from mambaglue_loc.train.data import CachedPairs, cache_paths, discover_photos
 from mambaglue_loc.train.ground_truth import IGNORE, UNMATCHABLE, matches_from_homography
 from mambaglue_loc.train.losses import assignment_nll, confidence_loss, ranking_auc
-from mambaglue_loc.train.trainer import load_conf, train
+from mambaglue_loc.train.trainer import load_conf, stage_data_conf, train
 
 
 def write_photos(folder: Path, count: int = 6) -> Path:
@@ -191,6 +191,29 @@ def test_tiny_training_lowers_the_loss_and_resumes(tmp_path: Path):
     for path, same in ((tuned, True), (fresh, False)):
         state = torch.load(path, weights_only=True)["model"]
         assert all(torch.equal(trained[k], state[k]) for k in trained) == same
+
+
+def test_a_stage_data_options_label_its_own_cache(tmp_path: Path):
+    """`data_options` relabel one stage's pairs: near misses (ignored) become unmatchable in a
+    cache of that stage's own, and the other stages' cache is left as it was."""
+    torch.set_num_threads(1)
+    conf = tiny_conf(tmp_path, steps=1)
+    strict = conf["stages"][0] | {"name": "strict", "data_options": {"negative_threshold": 3.0}}
+    train(conf | {"stages": [conf["stages"][0], strict]}, tmp_path / "run")
+    strict_conf = stage_data_conf(conf, strict)
+    assert cache_paths(strict_conf, "homography", "train") != cache_paths(
+        conf, "homography", "train"
+    )
+
+    def labels(c: dict) -> np.ndarray:
+        pairs = CachedPairs(cache_paths(c, "homography", "train"), 64)
+        return np.concatenate([pairs[i][f"gt_matches{j}"].numpy()
+                               for i in range(len(pairs)) for j in (0, 1)])  # fmt: skip
+
+    default, relabelled = labels(conf), labels(strict_conf)
+    assert np.array_equal(default >= 0, relabelled >= 0)  # the same matches
+    near_miss = (default == IGNORE) & (relabelled == UNMATCHABLE)
+    assert near_miss.any() and np.all(relabelled[default == UNMATCHABLE] == UNMATCHABLE)
 
 
 def test_unmatchable_weight_scales_only_the_unmatchable_terms():

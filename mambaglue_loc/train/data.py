@@ -337,17 +337,17 @@ class CachedPairs(torch.utils.data.Dataset):
         return len(self.keys)
 
     def __getitem__(self, index: int) -> dict:
-        key, j = self.keys[index]
-        if j not in self._files:
-            self._files[j] = h5py.File(self.paths[j], "r")
-        group = self._files[j][str(key)]
+        key, shard = self.keys[index]
+        if shard not in self._files:
+            self._files[shard] = h5py.File(self.paths[shard], "r")
+        group = self._files[shard][str(key)]
         size = torch.from_numpy(group["image_size"][()].astype(np.float32))
         item = {}
         for j in (0, 1):
             n = group[f"keypoints{j}"].shape[0]
             pad = self.max_keypoints - n
             if pad < 0:
-                raise ValueError(f"{self.paths[j]}:{key} has {n} > max_keypoints")
+                raise ValueError(f"{self.paths[shard]}:{key} has {n} > max_keypoints")
             image = {}
             for name in FEATURE_KEYS:
                 value = torch.from_numpy(group[f"{name}{j}"][()].astype(np.float32))

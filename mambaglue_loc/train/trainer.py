@@ -235,6 +235,13 @@ class MetricsLog:
 # ---------------------------------------------------------------------------------------------
 # The loop
 # ---------------------------------------------------------------------------------------------
+def stage_data_conf(conf: dict, stage: dict) -> dict:
+    """`conf` with the stage's `data_options` merged into its data set's conf: a stage may label
+    its pairs differently (say `negative_threshold`) and then trains on a cache of its own, since
+    a cache is named by its data conf."""
+    return merge(conf, {"data": {stage["data"]: stage.get("data_options", {})}})
+
+
 def learning_rate(stage: dict, local_step: int) -> float:
     """Linear warm-up, then cosine decay to a tenth over the stage."""
     if local_step < stage.get("warmup", 0):
@@ -286,21 +293,26 @@ def train(
     with open(output / "conf.yaml", "w") as f:
         yaml.safe_dump(conf, f, sort_keys=False)
     log = MetricsLog(output, step if resume else None)
-    kinds = sorted({s["data"] for s in conf["stages"]})
-    max_kpts = max(conf["data"][k]["max_keypoints"] for k in kinds)
-    datasets: dict[str, dict[str, CachedPairs]] = {}
+    max_kpts = max(
+        stage_data_conf(conf, s)["data"][s["data"]]["max_keypoints"] for s in conf["stages"]
+    )
+    datasets: dict[Path, dict[str, CachedPairs]] = {}
 
-    def pairs(kind: str, split: str) -> CachedPairs:
-        """A cache, built when a stage first needs it (a finished one is only read)."""
-        if kind not in datasets:
-            build_caches(conf, [kind], conf.get("cache_workers", 1))
-            datasets[kind] = {
+    def pairs(stage: dict, split: str) -> CachedPairs:
+        """A stage's cache, built when first needed (a finished one is only read)."""
+        kind, data_conf = stage["data"], stage_data_conf(conf, stage)
+        key = cache_paths(data_conf, kind, "train")[0]
+        if key not in datasets:
+            build_caches(data_conf, [kind], conf.get("cache_workers", 1))
+            datasets[key] = {
                 s: CachedPairs(
-                    cache_paths(conf, kind, s), max_kpts, conf["data"][kind][f"{s}_pairs"]
+                    cache_paths(data_conf, kind, s),
+                    max_kpts,
+                    data_conf["data"][kind][f"{s}_pairs"],
                 )
                 for s in ("train", "val")
             }
-        return datasets[kind][split]
+        return datasets[key][split]
 
     total = sum(s["steps"] for s in conf["stages"])
     progress = tqdm(total=total, initial=step, desc=output.name, smoothing=0.05)
@@ -316,12 +328,13 @@ def train(
             optimizer.load_state_dict(optimizer_state["state"])
         optimizer_state = None
         loss_fn = functools.partial(LOSSES[stage["loss"]], **stage.get("loss_options", {}))
-        dataset = pairs(stage["data"], "train")
+        dataset = pairs(stage, "train")
         size = stage.get("train_pairs", len(dataset))  # a stage may use only the first pairs
         if size > len(dataset):
             raise ValueError(
                 f"Stage {stage['name']} asks for {size} training pairs; the {stage['data']} "
-                f"cache holds {len(dataset)} (data.{stage['data']}.train_pairs)"
+                f"cache holds {len(dataset)} (data.{stage['data']}.train_pairs, or the "
+                "stage's data_options)"
             )
         model.train()
         while step < stage_end:
@@ -347,7 +360,7 @@ def train(
                 log.add(step, stage["name"], "train", metrics)
             if step % conf["validate_every"] == 0 or step == stage_end:
                 model.eval()
-                val = validate(model, pairs(stage["data"], "val"), conf, device, loss_fn)
+                val = validate(model, pairs(stage, "val"), conf, device, loss_fn)
                 model.train()
                 log.add(step, stage["name"], "val", val)
                 logger.info(

@@ -25,6 +25,8 @@ data:
     max_orientation_error: 30.0  # degrees; orientation-inconsistent matches are ignored
     min_matches: 16
     train_pairs: 11500  # the cache; each homography stage names how many of its first pairs it sees
+    # A stage may change this conf for itself with `data_options` (say, negative_threshold):
+    # it then trains and validates on a cache of its own.
     val_pairs: 96
   scenes:
     scene_seeds: [101, 102, 103, 104, 105, 106, 107, 108]
