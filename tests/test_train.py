@@ -216,6 +216,12 @@ def test_a_stage_data_options_label_its_own_cache(tmp_path: Path):
     assert near_miss.any() and np.all(relabelled[default == UNMATCHABLE] == UNMATCHABLE)
 
 
+def test_a_missing_cache_shard_is_named(tmp_path: Path):
+    shard = tmp_path / "homography-val-0123abcd-1of2.h5"
+    with pytest.raises(FileNotFoundError, match="homography-val-0123abcd-1of2.h5"):
+        CachedPairs([shard], 64)
+
+
 def test_unmatchable_weight_scales_only_the_unmatchable_terms():
     torch.manual_seed(0)
     log_assignment = torch.log_softmax(torch.randn(1, 4, 5).flatten(1), 1).view(1, 4, 5)

@@ -326,6 +326,11 @@ class CachedPairs(torch.utils.data.Dataset):
         self.paths, self.max_keypoints = [Path(p) for p in paths], max_keypoints
         keys = []
         for j, path in enumerate(self.paths):
+            if not path.exists():  # say which shard and who makes it, not h5py's errno
+                raise FileNotFoundError(
+                    f"Training cache shard {path} is missing: the trainer builds it "
+                    "(python -m mambaglue_loc.train --conf ...) with this data conf"
+                )
             with h5py.File(path, "r") as f:
                 keys += [(int(k), j) for k in f if f[k].attrs.get("complete", False)]
         self.keys = sorted(keys)[:limit]
