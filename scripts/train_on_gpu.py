@@ -13,7 +13,10 @@ and there (the device tool's `run`, with carry ["gpu_bundle"] and timeout_s 600)
 `run` builds the pair caches of configs/train/gpu_sift.yaml, one process per core. Then it
 times a few steps of each preset and gives the first stage as many steps as both presets can
 run, one after the other, in what is left of --minutes; the other stages keep theirs. Then it
-trains MambaGlue and the LightGlue preset, each from its shipped weights, with the same steps.
+trains MambaGlue and the LightGlue preset, each from its shipped weights, with the same steps:
+MambaGlue stops at its share of the time, and the LightGlue preset then trains exactly the steps
+MambaGlue reached, even if the timings were off and that runs past --minutes (a few seconds, with
+steps costed as measured).
 It writes flat into --output, because the tool brings back files at most two folders down and
 eight in all:
 - `{mambaglue,lightglue}_sift.pth`: the weights;
@@ -151,9 +154,11 @@ def run(
         run_dir = work / f"{preset}_sift"
         shutil.rmtree(run_dir, ignore_errors=True)
         begun = time.monotonic()
-        still_to_run = sum(t for p, t in timing.items() if p not in report["steps"])
-        allotted = timing[preset] / still_to_run * (deadline - begun - margin / 2)
-        weights = train(conf, run_dir, device=device, max_minutes=max(allotted, 6) / 60)
+        if preset == PRESETS[0]:  # its share of the time: the steps it reaches set the others'
+            allotted = timing[preset] / sum(timing.values()) * (deadline - begun - margin / 2)
+            weights = train(conf, run_dir, device=device, max_minutes=max(allotted, 6) / 60)
+        else:  # the same steps, not the same seconds: the comparison is on equal terms
+            weights = train(conf, run_dir, device=device, stop_after=report["steps"][PRESETS[0]])
         checkpoint = torch.load(run_dir / "checkpoint.pth", weights_only=False)
         if weights is None:  # out of time: the weights of the last checkpoint
             model = build_model(conf["model"])
