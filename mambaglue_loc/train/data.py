@@ -28,6 +28,7 @@ from tqdm import tqdm
 
 from ..extraction import confs as extraction_confs
 from ..extractors import SIFT
+from ..io import open_h5
 from .ground_truth import matches_from_depth, matches_from_homography
 
 logger = logging.getLogger(__name__)
@@ -326,12 +327,7 @@ class CachedPairs(torch.utils.data.Dataset):
         self.paths, self.max_keypoints = [Path(p) for p in paths], max_keypoints
         keys = []
         for j, path in enumerate(self.paths):
-            if not path.exists():  # say which shard and who makes it, not h5py's errno
-                raise FileNotFoundError(
-                    f"Training cache shard {path} is missing: the trainer builds it "
-                    "(python -m mambaglue_loc.train --conf ...) with this data conf"
-                )
-            with h5py.File(path, "r") as f:
+            with open_h5(path) as f:  # a missing or corrupt shard is named
                 keys += [(int(k), j) for k in f if f[k].attrs.get("complete", False)]
         self.keys = sorted(keys)[:limit]
         if not self.keys:
@@ -344,7 +340,7 @@ class CachedPairs(torch.utils.data.Dataset):
     def __getitem__(self, index: int) -> dict:
         key, shard = self.keys[index]
         if shard not in self._files:
-            self._files[shard] = h5py.File(self.paths[shard], "r")
+            self._files[shard] = open_h5(self.paths[shard])
         group = self._files[shard][str(key)]
         size = torch.from_numpy(group["image_size"][()].astype(np.float32))
         item = {}
