@@ -15,8 +15,8 @@ times a few steps of each preset and gives the first stage as many steps as both
 run, one after the other, in what is left of --minutes; the other stages keep theirs. Then it
 trains MambaGlue and the LightGlue preset, each from its shipped weights, with the same steps:
 MambaGlue stops at its share of the time, and the LightGlue preset then trains exactly the steps
-MambaGlue reached, even if the timings were off and that runs past --minutes (a few seconds, with
-steps costed as measured).
+MambaGlue reached, even if the timings were off and that runs past --minutes (by as much as
+they were off).
 It writes flat into --output, because the tool brings back files at most two folders down and
 eight in all:
 - `{mambaglue,lightglue}_sift.pth`: the weights;
@@ -160,7 +160,7 @@ def run(
         else:  # the same steps, not the same seconds: the comparison is on equal terms
             weights = train(conf, run_dir, device=device, stop_after=report["steps"][PRESETS[0]])
         checkpoint = torch.load(run_dir / "checkpoint.pth", weights_only=False)
-        if weights is None:  # out of time: the weights of the last checkpoint
+        if weights is None:  # stopped early (time or steps): the last checkpoint's weights
             model = build_model(conf["model"])
             model.load_state_dict(checkpoint["model"])
             weights = export_weights(model, run_dir / "weights.pth")
