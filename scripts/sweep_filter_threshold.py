@@ -16,7 +16,6 @@ import argparse
 import logging
 from pathlib import Path
 
-import numpy as np
 import torch
 
 from mambaglue_loc import io, matching
@@ -29,10 +28,7 @@ THRESHOLDS = (0.1, 0.2, 0.3, 0.4, 0.5, 0.6, 0.7, 0.8)
 def summary_at(pairs: list, runs: list[dict], threshold: float | None) -> dict:
     """The evaluation's summary of `runs` with the matches at or below `threshold` dropped."""
     if threshold is not None:
-        runs = [
-            {**run, "matches0": np.where(run["scores0"] > threshold, run["matches0"], -1)}
-            for run in runs
-        ]
+        runs = hom.cut_at(runs, threshold)
     return hom.summarize(hom.pair_records(pairs, runs, "pycolmap", 2.0))
 
 

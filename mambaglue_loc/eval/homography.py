@@ -179,6 +179,28 @@ def reprojection_error(p0: np.ndarray, p1: np.ndarray, H_1from0: np.ndarray) -> 
     return (forward + backward) / 2
 
 
+def matched_points(
+    feats0: dict, feats1: dict, matches0: np.ndarray
+) -> tuple[np.ndarray, np.ndarray]:
+    """The keypoints of image 0 and of image 1 that `matches0` pairs, row by row."""
+    valid = matches0 > -1
+    return feats0["keypoints"][valid], feats1["keypoints"][matches0[valid]]
+
+
+def count_correct(p0: np.ndarray, p1: np.ndarray, H_1from0: np.ndarray) -> int:
+    """How many matched points are within `CORRECT_PX` of each other under the homography."""
+    return int((reprojection_error(p0, p1, H_1from0) < CORRECT_PX).sum()) if len(p0) else 0
+
+
+def cut_at(runs: list[dict], threshold: float) -> list[dict]:
+    """`runs` with every match scored at or below `threshold` dropped: what a learned preset's
+    `filter_threshold` does to its mutual matches, so one unthresholded run serves any cut."""
+    return [
+        {**run, "matches0": np.where(run["scores0"] > threshold, run["matches0"], -1)}
+        for run in runs
+    ]
+
+
 def pair_metrics(
     feats0: dict,
     feats1: dict,
@@ -190,9 +212,8 @@ def pair_metrics(
 ) -> dict:
     """Precision at 3 px, correct and total matches, and the corner errors of a DLT fit and of
     a robust fit for each of `ransac_seeds` seeds (0, 1, ...) of its random sampling."""
-    valid = matches0 > -1
-    p0, p1 = feats0["keypoints"][valid], feats1["keypoints"][matches0[valid]]
-    correct = int((reprojection_error(p0, p1, H_gt) < CORRECT_PX).sum()) if len(p0) else 0
+    p0, p1 = matched_points(feats0, feats1, matches0)
+    correct = count_correct(p0, p1, H_gt)
     size = feats0["image_size"]
     return {
         "precision": correct / len(p0) if len(p0) else 0.0,

@@ -1,0 +1,152 @@
+"""Where the learned presets' wrong matches sit: their error rate split by NN-ratio's on each pair.
+
+    python scripts/error_by_pair_difficulty.py --seed 30000 --num_pairs 200 --thresholds 0.1,0.6
+
+The training issue's precision is a mean over pairs, and a pair with no match counts 0%, so a
+few pairs that no matcher gets right can hold the mean below a target however precise the rest
+are. This tells those pairs from the ones a preset should do better on. The pairs (the threshold
+sweep's draw by default) are binned by NN-ratio's precision on them. For each learned preset
+(exit test on) cut at each threshold, and each bin, the table gives:
+- the preset's mean precision on the bin's pairs;
+- the bin's share of the error rate, in points of 100 - mean precision over all pairs;
+- the pairs the cut leaves with no match;
+- correct matches per pair, and the median of the pair's labelled matches (the training
+  labels: mutual nearest keypoints within 3 px, orientations consistent), which says whether
+  correct matches were there to be found.
+`--keep_best K` adds rows where each pair keeps at least its K best-scoring mutual matches
+whatever the threshold: whether a rule that never empties a pair would close the gap.
+"""
+
+from __future__ import annotations
+
+import argparse
+import logging
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from mambaglue_loc import io, matching
+from mambaglue_loc.eval import homography as hom
+from mambaglue_loc.presets import merge
+from mambaglue_loc.train.ground_truth import matches_from_homography
+
+BINS = ((0.0, 0.0), (0.0, 0.5), (0.5, 0.8), (0.8, 0.95), (0.95, 1.0))  # (lo, hi]; first: == 0
+
+
+def per_pair(pairs: list, runs: list[dict]) -> np.ndarray:
+    """Correct and total matches of each pair: pairs x 2."""
+    counts = []
+    for (feats0, feats1, H_gt), run in zip(pairs, runs, strict=True):
+        p0, p1 = hom.matched_points(feats0, feats1, run["matches0"])
+        counts.append((hom.count_correct(p0, p1, H_gt), len(p0)))
+    return np.array(counts, np.int64).reshape(-1, 2)
+
+
+def precision(counts: np.ndarray) -> np.ndarray:
+    """Per-pair precision, 0 for a pair without matches (as the evaluation counts it)."""
+    return np.where(counts[:, 1] > 0, counts[:, 0] / np.maximum(counts[:, 1], 1), 0.0)
+
+
+def labelled_matches(pairs: list, data_conf: dict) -> np.ndarray:
+    """How many training-label matches each pair has."""
+    out = []
+    for feats0, feats1, H_gt in pairs:
+        size = tuple(int(v) for v in feats0["image_size"])
+        gt0, _ = matches_from_homography(
+            feats0["keypoints"],
+            feats1["keypoints"],
+            H_gt,
+            size,
+            size,
+            data_conf["positive_threshold"],
+            data_conf["negative_threshold"],
+            feats0["oris"],
+            feats1["oris"],
+            data_conf.get("max_orientation_error"),
+        )
+        out.append(int((gt0 >= 0).sum()))
+    return np.array(out)
+
+
+def keep_best(runs: list[dict], threshold: float, k: int) -> list[dict]:
+    """Mutual matches above `threshold`, and at least the `k` best-scoring ones of each pair."""
+    out = []
+    for run in runs:
+        matches0, scores0 = run["matches0"], run["scores0"]
+        mutual = matches0 > -1
+        best = np.argsort(-np.where(mutual, scores0, -np.inf))[:k]
+        keep = mutual & (scores0 > threshold)
+        keep[best[mutual[best]]] = True
+        out.append({**run, "matches0": np.where(keep, matches0, -1)})
+    return out
+
+
+def rows(label: str, counts: np.ndarray, bins: list[np.ndarray], labels: np.ndarray) -> list[str]:
+    prec = precision(counts)
+    out = [
+        f"| {label} | all | {len(prec)} | {100 * prec.mean():.1f} | {100 * (1 - prec.mean()):.1f}"
+        f" | {int((counts[:, 1] == 0).sum())} | {counts[:, 0].mean():.1f} |"
+        f" {np.median(labels):.0f} |"
+    ]
+    for (lo, hi), sel in zip(BINS, bins, strict=True):
+        if not sel.any():
+            continue
+        name = "0%" if hi == 0 else f"{100 * lo:g}–{100 * hi:g}%"
+        out.append(
+            f"| {label} | {name} | {int(sel.sum())} | {100 * prec[sel].mean():.1f} |"
+            f" {100 * (1 - prec[sel]).sum() / len(prec):.1f} |"
+            f" {int((counts[sel, 1] == 0).sum())} | {counts[sel, 0].mean():.1f} |"
+            f" {np.median(labels[sel]):.0f} |"
+        )
+    return out
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--seed", type=int, default=30000)
+    parser.add_argument("--num_pairs", type=int, default=200)
+    parser.add_argument("--matchers", default="mambaglue")
+    parser.add_argument("--thresholds", default="0.1,0.6")
+    parser.add_argument("--keep_best", type=int, default=0)
+    parser.add_argument("--output", default="runs/error_by_pair_difficulty.md")
+    parser.add_argument("--threads", type=int, default=2)
+    args = parser.parse_args()
+    logging.basicConfig(level=logging.INFO, format="%(asctime)s %(levelname)s %(message)s")
+    torch.set_num_threads(args.threads)
+    conf = hom.load_conf(hom.DEFAULT_TRAIN_CONF)
+    thresholds = [float(t) for t in args.thresholds.split(",")]
+    header = (
+        "| matcher | NN-ratio's precision | pairs | PR@3px | error points | no match |"
+        " correct | labelled matches (median) |"
+    )
+    lines = [f"Seed {args.seed}, {args.num_pairs} pairs per condition, 1024 keypoints.", ""]
+    for condition in hom.CONDITIONS:
+        data_conf = hom.pair_conf(conf, condition, 1024, None)
+        path = hom.cache_path(Path(conf["cache_dir"]), data_conf, args.seed, condition)
+        hom.build_pairs(path, data_conf, args.seed, args.num_pairs)
+        pairs = hom.load_pairs(path, args.num_pairs)
+        labels = labelled_matches(pairs, data_conf)
+        nn_runs, _ = hom.run_matcher(matching.confs["nn-ratio"], pairs, "nn-ratio")
+        nn = precision(per_pair(pairs, nn_runs))
+        bins = [(nn == 0) if hi == 0 else (nn > lo) & (nn <= hi) for lo, hi in BINS]
+        lines += [f"## {condition}", "", header, "|---|---|---:|---:|---:|---:|---:|---:|"]
+        lines += rows("nn-ratio", per_pair(pairs, nn_runs), bins, labels)
+        for name in args.matchers.split(","):
+            conf_m = merge(matching.confs[name], {"model": {"model": {"filter_threshold": -1}}})
+            runs, _ = hom.run_matcher(conf_m, pairs, name)
+            for t in thresholds:
+                lines += rows(f"{name} > {t:g}", per_pair(pairs, hom.cut_at(runs, t)), bins, labels)
+                if args.keep_best:
+                    cut = keep_best(runs, t, args.keep_best)
+                    lines += rows(
+                        f"{name} > {t:g}, best {args.keep_best}", per_pair(pairs, cut), bins, labels
+                    )
+        lines.append("")
+    text = "\n".join(lines) + "\n"
+    print(text)
+    io.write_text_atomic(Path(args.output), text)
+
+
+if __name__ == "__main__":
+    main()
