@@ -20,13 +20,11 @@ whatever the threshold: whether a rule that never empties a pair would close the
 from __future__ import annotations
 
 import argparse
-import logging
 from pathlib import Path
 
 import numpy as np
-import torch
 
-from mambaglue_loc import io, matching
+from mambaglue_loc import matching
 from mambaglue_loc.eval import homography as hom
 from mambaglue_loc.presets import merge
 from mambaglue_loc.train.ground_truth import matches_from_homography
@@ -104,16 +102,11 @@ def rows(label: str, counts: np.ndarray, bins: list[np.ndarray], labels: np.ndar
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--seed", type=int, default=30000)
-    parser.add_argument("--num_pairs", type=int, default=200)
     parser.add_argument("--matchers", default="mambaglue")
     parser.add_argument("--thresholds", default="0.1,0.6")
     parser.add_argument("--keep_best", type=int, default=0)
     parser.add_argument("--output", default="runs/error_by_pair_difficulty.md")
-    parser.add_argument("--threads", type=int, default=2)
-    args = parser.parse_args()
-    logging.basicConfig(level=logging.INFO, format="%(asctime)s %(levelname)s %(message)s")
-    torch.set_num_threads(args.threads)
+    args = hom.parse_draw_arguments(parser)
     conf = hom.load_conf(hom.DEFAULT_TRAIN_CONF)
     thresholds = [float(t) for t in args.thresholds.split(",")]
     header = (
@@ -122,10 +115,7 @@ def main() -> None:
     )
     lines = [f"Seed {args.seed}, {args.num_pairs} pairs per condition, 1024 keypoints.", ""]
     for condition in hom.CONDITIONS:
-        data_conf = hom.pair_conf(conf, condition, 1024, None)
-        path = hom.cache_path(Path(conf["cache_dir"]), data_conf, args.seed, condition)
-        hom.build_pairs(path, data_conf, args.seed, args.num_pairs)
-        pairs = hom.load_pairs(path, args.num_pairs)
+        data_conf, pairs, _ = hom.held_out_pairs(conf, condition, args.seed, args.num_pairs)
         labels = labelled_matches(pairs, data_conf)
         nn_runs, _ = hom.run_matcher(matching.confs["nn-ratio"], pairs, "nn-ratio")
         nn = precision(per_pair(pairs, nn_runs))
@@ -143,9 +133,7 @@ def main() -> None:
                         f"{name} > {t:g}, best {args.keep_best}", per_pair(pairs, cut), bins, labels
                     )
         lines.append("")
-    text = "\n".join(lines) + "\n"
-    print(text)
-    io.write_text_atomic(Path(args.output), text)
+    print(hom.write_report(lines, Path(args.output)))
 
 
 if __name__ == "__main__":

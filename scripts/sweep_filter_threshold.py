@@ -13,12 +13,9 @@ equals one evaluation per threshold. NN-ratio on the same pairs is the reference
 from __future__ import annotations
 
 import argparse
-import logging
 from pathlib import Path
 
-import torch
-
-from mambaglue_loc import io, matching
+from mambaglue_loc import matching
 from mambaglue_loc.eval import homography as hom
 from mambaglue_loc.presets import merge
 
@@ -42,22 +39,14 @@ def row(label: str, threshold: str, s: dict) -> str:
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--seed", type=int, default=30000)
-    parser.add_argument("--num_pairs", type=int, default=200)
     parser.add_argument("--matchers", default="lightglue,mambaglue")
     parser.add_argument("--output", default="runs/sweep_filter_threshold.md")
-    parser.add_argument("--threads", type=int, default=2)
-    args = parser.parse_args()
-    logging.basicConfig(level=logging.INFO, format="%(asctime)s %(levelname)s %(message)s")
-    torch.set_num_threads(args.threads)
+    args = hom.parse_draw_arguments(parser)
     conf = hom.load_conf(hom.DEFAULT_TRAIN_CONF)
     lines = [f"Seed {args.seed}, {args.num_pairs} pairs per condition, 1024 keypoints.", ""]
     header = "| matcher | threshold | PR@3px | correct | matches | AUC@5px | layers |"
     for condition in hom.CONDITIONS:
-        data_conf = hom.pair_conf(conf, condition, 1024, None)
-        path = hom.cache_path(Path(conf["cache_dir"]), data_conf, args.seed, condition)
-        hom.build_pairs(path, data_conf, args.seed, args.num_pairs)
-        pairs = hom.load_pairs(path, args.num_pairs)
+        _, pairs, _ = hom.held_out_pairs(conf, condition, args.seed, args.num_pairs)
         lines += [f"## {condition}", "", header, "|---|---:|---:|---:|---:|---:|---:|"]
         nn_runs, _ = hom.run_matcher(matching.confs["nn-ratio"], pairs, "nn-ratio")
         nn = summary_at(pairs, nn_runs, None)
@@ -71,9 +60,7 @@ def main() -> None:
                 for t in THRESHOLDS:
                     lines.append(row(label, f"{t:g}", summary_at(pairs, runs, t)))
         lines.append("")
-    text = "\n".join(lines) + "\n"
-    print(text)
-    io.write_text_atomic(Path(args.output), text)
+    print(hom.write_report(lines, Path(args.output)))
 
 
 if __name__ == "__main__":

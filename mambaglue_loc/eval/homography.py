@@ -118,6 +118,43 @@ def build_pairs(path: Path, conf: dict, seed: int, num_pairs: int) -> dict:
         return {key: int(f.attrs[key]) for key in ("val_photos", "textured_photos")}
 
 
+def held_out_pairs(
+    conf: dict,
+    condition: str,
+    seed: int,
+    num_pairs: int,
+    max_keypoints: int = 1024,
+    photo_dirs: list[str] | None = None,
+    cache_dir: Path | None = None,
+) -> tuple[dict, list[tuple[dict, dict, np.ndarray]], dict]:
+    """One condition's pairs of a draw, built into the cache on first use: their data conf, the
+    pairs, and what `build_pairs` says of the photos."""
+    data_conf = pair_conf(conf, condition, max_keypoints, photo_dirs)
+    path = cache_path(Path(conf["cache_dir"] if cache_dir is None else cache_dir), data_conf, seed,
+                      condition)  # fmt: skip
+    photos = build_pairs(path, data_conf, seed, num_pairs)
+    return data_conf, load_pairs(path, num_pairs), photos
+
+
+def parse_draw_arguments(parser: argparse.ArgumentParser) -> argparse.Namespace:
+    """Parse a diagnostic script's arguments, with the draw's `--seed` (the threshold sweep's by
+    default), `--num_pairs` and `--threads`; set up logging and torch's threads."""
+    parser.add_argument("--seed", type=int, default=30000)
+    parser.add_argument("--num_pairs", type=int, default=200)
+    parser.add_argument("--threads", type=int, default=2)
+    args = parser.parse_args()
+    logging.basicConfig(level=logging.INFO, format="%(asctime)s %(levelname)s %(message)s")
+    torch.set_num_threads(args.threads)
+    return args
+
+
+def write_report(lines: list[str], output: Path) -> str:
+    """A diagnostic script's markdown report, written atomically to `output`; returns its text."""
+    text = "\n".join(lines) + "\n"
+    io.write_text_atomic(output, text)
+    return text
+
+
 def _write_pair(f: h5py.File, index: int, feats: list[dict], extra: dict) -> None:
     key = str(index)
     if key in f:  # an incomplete group of a killed run
@@ -523,10 +560,9 @@ def evaluate(
     variants = matcher_variants(matchers, random_weights, full_depth)
     results, exit_test, photos = {}, {}, {}
     for condition in CONDITIONS:
-        data_conf = pair_conf(conf, condition, max_keypoints, photo_dirs)
-        path = cache_path(cache_dir, data_conf, seed, condition)
-        photos = build_pairs(path, data_conf, seed, num_pairs)
-        pairs = load_pairs(path, num_pairs)
+        _, pairs, photos = held_out_pairs(
+            conf, condition, seed, num_pairs, max_keypoints, photo_dirs, cache_dir
+        )
         results[condition], exit_test[condition], records = {}, {}, {}
         for label, matcher_conf in variants:
             records[label], n_layers = evaluate_matcher(
