@@ -27,7 +27,7 @@ import numpy as np
 from mambaglue_loc import matching
 from mambaglue_loc.eval import homography as hom
 from mambaglue_loc.presets import merge
-from mambaglue_loc.train.ground_truth import matches_from_homography
+from mambaglue_loc.train.data import homography_labels
 
 BINS = ((0.0, 0.0), (0.0, 0.5), (0.5, 0.8), (0.8, 0.95), (0.95, 1.0))  # (lo, hi]; first: == 0
 
@@ -48,35 +48,25 @@ def precision(counts: np.ndarray) -> np.ndarray:
 
 def labelled_matches(pairs: list, data_conf: dict) -> np.ndarray:
     """How many training-label matches each pair has."""
-    out = []
+    counts = []
     for feats0, feats1, H_gt in pairs:
         size = tuple(int(v) for v in feats0["image_size"])
-        gt0, _ = matches_from_homography(
-            feats0["keypoints"],
-            feats1["keypoints"],
-            H_gt,
-            size,
-            size,
-            data_conf["positive_threshold"],
-            data_conf["negative_threshold"],
-            feats0["oris"],
-            feats1["oris"],
-            data_conf.get("max_orientation_error"),
-        )
-        out.append(int((gt0 >= 0).sum()))
-    return np.array(out)
+        gt0, _ = homography_labels(feats0, feats1, H_gt, size, data_conf)
+        counts.append(int((gt0 >= 0).sum()))
+    return np.array(counts)
 
 
 def keep_best(runs: list[dict], threshold: float, k: int) -> list[dict]:
-    """Mutual matches above `threshold`, and at least the `k` best-scoring ones of each pair."""
+    """`hom.cut_at(runs, threshold)`, with the `k` best-scoring mutual matches of each pair kept
+    whatever their score."""
     out = []
-    for run in runs:
-        matches0, scores0 = run["matches0"], run["scores0"]
-        mutual = matches0 > -1
-        best = np.argsort(-np.where(mutual, scores0, -np.inf))[:k]
-        keep = mutual & (scores0 > threshold)
-        keep[best[mutual[best]]] = True
-        out.append({**run, "matches0": np.where(keep, matches0, -1)})
+    for run, cut in zip(runs, hom.cut_at(runs, threshold), strict=True):
+        mutual = run["matches0"] > -1
+        best = np.argsort(-np.where(mutual, run["scores0"], -np.inf))[:k]
+        best = best[mutual[best]]
+        matches0 = cut["matches0"].copy()
+        matches0[best] = run["matches0"][best]
+        out.append({**cut, "matches0": matches0})
     return out
 
 
@@ -118,10 +108,11 @@ def main() -> None:
         data_conf, pairs, _ = hom.held_out_pairs(conf, condition, args.seed, args.num_pairs)
         labels = labelled_matches(pairs, data_conf)
         nn_runs, _ = hom.run_matcher(matching.confs["nn-ratio"], pairs, "nn-ratio")
-        nn = precision(per_pair(pairs, nn_runs))
+        nn_counts = per_pair(pairs, nn_runs)
+        nn = precision(nn_counts)
         bins = [(nn == 0) if hi == 0 else (nn > lo) & (nn <= hi) for lo, hi in BINS]
         lines += [f"## {condition}", "", header, "|---|---|---:|---:|---:|---:|---:|---:|"]
-        lines += rows("nn-ratio", per_pair(pairs, nn_runs), bins, labels)
+        lines += rows("nn-ratio", nn_counts, bins, labels)
         for name in args.matchers.split(","):
             conf_m = merge(matching.confs[name], {"model": {"model": {"filter_threshold": -1}}})
             runs, _ = hom.run_matcher(conf_m, pairs, name)

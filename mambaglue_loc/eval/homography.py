@@ -130,8 +130,8 @@ def held_out_pairs(
     """One condition's pairs of a draw, built into the cache on first use: their data conf, the
     pairs, and what `build_pairs` says of the photos."""
     data_conf = pair_conf(conf, condition, max_keypoints, photo_dirs)
-    path = cache_path(Path(conf["cache_dir"] if cache_dir is None else cache_dir), data_conf, seed,
-                      condition)  # fmt: skip
+    cache_dir = Path(conf["cache_dir"] if cache_dir is None else cache_dir)
+    path = cache_path(cache_dir, data_conf, seed, condition)
     photos = build_pairs(path, data_conf, seed, num_pairs)
     return data_conf, load_pairs(path, num_pairs), photos
 

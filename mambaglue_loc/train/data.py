@@ -186,19 +186,27 @@ def _homography_pair(photos: PhotoCache, rng: np.random.Generator, conf: dict, e
     images = [photometric(im, rng, p) for im, p in zip(images, night, strict=True)]
     feats = [extract(extractor, im, conf["max_keypoints"]) for im in images]
     H_1from0 = np.linalg.inv(H1) @ H0
-    gt0, gt1 = matches_from_homography(
-        feats[0]["keypoints"],
-        feats[1]["keypoints"],
+    gt0, gt1 = homography_labels(feats[0], feats[1], H_1from0, size, conf)
+    return feats, gt0, gt1, {"H_1from0": H_1from0, "image_size": np.array(size)}
+
+
+def homography_labels(
+    feats0: dict, feats1: dict, H_1from0: np.ndarray, size: tuple[int, int], conf: dict
+) -> tuple[np.ndarray, np.ndarray]:
+    """The training labels of two same-size images related by `H_1from0`, with the thresholds
+    of the data conf `conf`."""
+    return matches_from_homography(
+        feats0["keypoints"],
+        feats1["keypoints"],
         H_1from0,
         size,
         size,
         conf["positive_threshold"],
         conf["negative_threshold"],
-        feats[0]["oris"],
-        feats[1]["oris"],
+        feats0["oris"],
+        feats1["oris"],
         conf.get("max_orientation_error"),
     )
-    return feats, gt0, gt1, {"H_1from0": H_1from0, "image_size": np.array(size)}
 
 
 # ---------------------------------------------------------------------------------------------
