@@ -32,20 +32,6 @@ from mambaglue_loc.train.data import homography_labels
 BINS = ((0.0, 0.0), (0.0, 0.5), (0.5, 0.8), (0.8, 0.95), (0.95, 1.0))  # (lo, hi]; first: == 0
 
 
-def per_pair(pairs: list, runs: list[dict]) -> np.ndarray:
-    """Correct and total matches of each pair: pairs x 2."""
-    counts = []
-    for (feats0, feats1, H_gt), run in zip(pairs, runs, strict=True):
-        p0, p1 = hom.matched_points(feats0, feats1, run["matches0"])
-        counts.append((hom.count_correct(p0, p1, H_gt), len(p0)))
-    return np.array(counts, np.int64).reshape(-1, 2)
-
-
-def precision(counts: np.ndarray) -> np.ndarray:
-    """Per-pair precision, 0 for a pair without matches (as the evaluation counts it)."""
-    return np.where(counts[:, 1] > 0, counts[:, 0] / np.maximum(counts[:, 1], 1), 0.0)
-
-
 def labelled_matches(pairs: list, data_conf: dict) -> np.ndarray:
     """How many training-label matches each pair has."""
     counts = []
@@ -71,7 +57,7 @@ def keep_best(runs: list[dict], threshold: float, k: int) -> list[dict]:
 
 
 def rows(label: str, counts: np.ndarray, bins: list[np.ndarray], labels: np.ndarray) -> list[str]:
-    prec = precision(counts)
+    prec = hom.pair_precision(counts)
     out = [
         f"| {label} | all | {len(prec)} | {100 * prec.mean():.1f} | {100 * (1 - prec.mean()):.1f}"
         f" | {int((counts[:, 1] == 0).sum())} | {counts[:, 0].mean():.1f} |"
@@ -108,8 +94,8 @@ def main() -> None:
         data_conf, pairs, _ = hom.held_out_pairs(conf, condition, args.seed, args.num_pairs)
         labels = labelled_matches(pairs, data_conf)
         nn_runs, _ = hom.run_matcher(matching.confs["nn-ratio"], pairs, "nn-ratio")
-        nn_counts = per_pair(pairs, nn_runs)
-        nn = precision(nn_counts)
+        nn_counts = hom.match_counts(pairs, nn_runs)
+        nn = hom.pair_precision(nn_counts)
         bins = [(nn == 0) if hi == 0 else (nn > lo) & (nn <= hi) for lo, hi in BINS]
         lines += [f"## {condition}", "", header, "|---|---|---:|---:|---:|---:|---:|---:|"]
         lines += rows("nn-ratio", nn_counts, bins, labels)
@@ -117,11 +103,16 @@ def main() -> None:
             conf_m = merge(matching.confs[name], {"model": {"model": {"filter_threshold": -1}}})
             runs, _ = hom.run_matcher(conf_m, pairs, name)
             for t in thresholds:
-                lines += rows(f"{name} > {t:g}", per_pair(pairs, hom.cut_at(runs, t)), bins, labels)
+                lines += rows(
+                    f"{name} > {t:g}", hom.match_counts(pairs, hom.cut_at(runs, t)), bins, labels
+                )
                 if args.keep_best:
                     cut = keep_best(runs, t, args.keep_best)
                     lines += rows(
-                        f"{name} > {t:g}, best {args.keep_best}", per_pair(pairs, cut), bins, labels
+                        f"{name} > {t:g}, best {args.keep_best}",
+                        hom.match_counts(pairs, cut),
+                        bins,
+                        labels,
                     )
         lines.append("")
     print(hom.write_report(lines, Path(args.output)))

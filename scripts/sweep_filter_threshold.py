@@ -8,6 +8,10 @@ preset runs once per pair and variant (exit test, full depth) with no threshold,
 mutual matches are then cut at each threshold — `filter_matches` keeps a mutual match exactly
 when its score exceeds the threshold, and neither the exit test nor pruning reads it, so this
 equals one evaluation per threshold. NN-ratio on the same pairs is the reference row.
+
+Below each condition's table, the training issue's comparison: each variant's precision at
+NN-ratio's number of correct matches (interpolated between the two neighbouring cuts of a
+0.02 grid), beside the target of half NN-ratio's wrong matches.
 """
 
 from __future__ import annotations
@@ -51,6 +55,14 @@ def main() -> None:
         nn_runs, _ = hom.run_matcher(matching.confs["nn-ratio"], pairs, "nn-ratio")
         nn = summary_at(pairs, nn_runs, None)
         lines.append(row("nn-ratio", "–", nn))
+        target = 100 - (100 - nn["precision"]) / 2
+        at_nn = [
+            "",
+            f"At NN-ratio's {nn['correct']:.1f} correct matches (target: {target:.1f}% precise):",
+            "",
+            "| matcher | PR@3px | threshold |",
+            "|---|---:|---:|",
+        ]
         for name in args.matchers.split(","):
             for label, variant in ((name, {}), (name + hom.FULL_DEPTH_SUFFIX, hom.FULL_DEPTH)):
                 conf_m = merge(
@@ -59,7 +71,11 @@ def main() -> None:
                 runs, _ = hom.run_matcher(conf_m, pairs, label)
                 for t in THRESHOLDS:
                     lines.append(row(label, f"{t:g}", summary_at(pairs, runs, t)))
-        lines.append("")
+                at = hom.precision_at_count(pairs, runs, nn["correct"])
+                at_nn.append(
+                    f"| {label} | {at[0]:.1f} | {at[1]:.2f} |" if at else f"| {label} | – | – |"
+                )
+        lines += [*at_nn, ""]
     print(hom.write_report(lines, Path(args.output)))
 
 

@@ -55,6 +55,26 @@ def test_pair_metrics_with_planted_wrong_matches():
     assert (none["matches"], none["precision"], none["robust_errors"]) == (0, 0.0, [math.inf] * 2)
 
 
+def test_precision_at_a_number_of_correct_matches_interpolates_between_cuts():
+    k = np.stack([50.0 * np.arange(10), np.full(10, 100.0)], 1).astype(np.float32)  # 50 px apart
+    feats = {"keypoints": k, "image_size": np.array([640, 480])}
+    matches0 = np.array([0, 1, 2, 3, 4, 5, 7, 8, 9, 6])  # the last four are wrong
+    scores0 = np.array([0.9, 0.8, 0.7, 0.6, 0.5, 0.4, 0.85, 0.55, 0.3, 0.2])
+    pair, run = (feats, feats, np.eye(3)), {"matches0": matches0, "scores0": scores0}
+    empty = {"matches0": np.full(10, -1), "scores0": np.zeros(10)}
+    counts = ev.match_counts([pair, pair], [run, empty])
+    assert counts.tolist() == [[6, 10], [0, 0]]
+    assert ev.pair_precision(counts).tolist() == [0.6, 0.0]  # no match counts 0%
+    # cuts: > 0.1 keeps 6 of 10 right, > 0.45 5 of 7, > 0.75 2 of 3
+    cuts = (0.1, 0.45, 0.75)
+    precision, cut = ev.precision_at_count([pair], [run], 5.5, cuts)
+    assert (precision, cut) == pytest.approx((100 * (0.6 + 5 / 7) / 2, 0.275))
+    precision, cut = ev.precision_at_count([pair], [run], 3.5, cuts)
+    assert (precision, cut) == pytest.approx((100 * (5 / 7 + 2 / 3) / 2, 0.6))
+    assert ev.precision_at_count([pair], [run], 7, cuts) is None  # no cut keeps that many
+    assert ev.precision_at_count([pair], [run], 1, cuts) is None
+
+
 def test_seed_mean_auc_averages_the_seeds():
     errors = np.array([[1.0, 3.0], [2.0, 4.0], [math.inf, 0.5]])  # 3 pairs x 2 seeds
     per_seed = [ev.error_auc(errors[:, s], (5.0,))[0] for s in range(2)]

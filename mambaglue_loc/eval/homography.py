@@ -18,6 +18,7 @@ from __future__ import annotations
 import argparse
 import copy
 import hashlib
+import itertools
 import json
 import logging
 import math
@@ -236,6 +237,41 @@ def cut_at(runs: list[dict], threshold: float) -> list[dict]:
         {**run, "matches0": np.where(run["scores0"] > threshold, run["matches0"], -1)}
         for run in runs
     ]
+
+
+def match_counts(pairs: list, runs: list[dict]) -> np.ndarray:
+    """Correct and total matches of each pair: pairs x 2."""
+    counts = []
+    for (feats0, feats1, H_gt), run in zip(pairs, runs, strict=True):
+        p0, p1 = matched_points(feats0, feats1, run["matches0"])
+        counts.append((count_correct(p0, p1, H_gt), len(p0)))
+    return np.array(counts, np.int64).reshape(-1, 2)
+
+
+def pair_precision(counts: np.ndarray) -> np.ndarray:
+    """Per-pair precision of `match_counts`, 0 for a pair without matches (as `pair_metrics`)."""
+    return np.where(counts[:, 1] > 0, counts[:, 0] / np.maximum(counts[:, 1], 1), 0.0)
+
+
+FINE_CUTS = tuple(round(0.02 * i, 2) for i in range(1, 50))  # 0.02 ... 0.98
+
+
+def precision_at_count(
+    pairs: list, runs: list[dict], count: float, thresholds: tuple[float, ...] = FINE_CUTS
+) -> tuple[float, float] | None:
+    """Mean precision (%) of unthresholded `runs` at the cut that leaves `count` correct matches
+    per pair, and that cut: interpolated linearly between the two neighbouring `thresholds`.
+    The training issue's targets compare precisions at NN-ratio's number of correct matches;
+    None when no two cuts bracket `count`."""
+    curve = []
+    for t in thresholds:
+        counts = match_counts(pairs, cut_at(runs, t))
+        curve.append((t, 100 * float(pair_precision(counts).mean()), float(counts[:, 0].mean())))
+    for (t0, p0, c0), (t1, p1, c1) in itertools.pairwise(curve):
+        if c0 >= count >= c1:
+            w = (c0 - count) / (c0 - c1) if c0 != c1 else 0.0
+            return p0 + w * (p1 - p0), t0 + w * (t1 - t0)
+    return None
 
 
 def pair_metrics(
