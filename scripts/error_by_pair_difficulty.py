@@ -24,7 +24,6 @@ from pathlib import Path
 
 import numpy as np
 
-from mambaglue_loc import matching
 from mambaglue_loc.eval import homography as hom
 from mambaglue_loc.presets import merge
 from mambaglue_loc.train.data import homography_labels
@@ -83,6 +82,7 @@ def main() -> None:
     parser.add_argument("--keep_best", type=int, default=0)
     parser.add_argument("--output", default="runs/error_by_pair_difficulty.md")
     args = hom.parse_draw_arguments(parser)
+    presets = {name: hom.matcher_conf(name) for name in args.matchers.split(",")}
     conf = hom.load_conf(hom.DEFAULT_TRAIN_CONF)
     thresholds = [float(t) for t in args.thresholds.split(",")]
     header = (
@@ -93,14 +93,14 @@ def main() -> None:
     for condition in hom.CONDITIONS:
         data_conf, pairs, _ = hom.held_out_pairs(conf, condition, args.seed, args.num_pairs)
         labels = labelled_matches(pairs, data_conf)
-        nn_runs, _ = hom.run_matcher(matching.confs["nn-ratio"], pairs, "nn-ratio")
+        nn_runs, _ = hom.run_matcher(hom.matcher_conf("nn-ratio"), pairs, "nn-ratio")
         nn_counts = hom.match_counts(pairs, nn_runs)
         nn = hom.pair_precision(nn_counts)
         bins = [(nn == 0) if hi == 0 else (nn > lo) & (nn <= hi) for lo, hi in BINS]
         lines += [f"## {condition}", "", header, "|---|---|---:|---:|---:|---:|---:|---:|"]
         lines += rows("nn-ratio", nn_counts, bins, labels)
-        for name in args.matchers.split(","):
-            conf_m = merge(matching.confs[name], {"model": {"model": {"filter_threshold": -1}}})
+        for name, preset in presets.items():
+            conf_m = merge(preset, {"model": {"model": {"filter_threshold": -1}}})
             runs, _ = hom.run_matcher(conf_m, pairs, name)
             for t in thresholds:
                 lines += rows(

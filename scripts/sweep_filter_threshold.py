@@ -19,7 +19,6 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
-from mambaglue_loc import matching
 from mambaglue_loc.eval import homography as hom
 from mambaglue_loc.presets import merge
 
@@ -46,13 +45,14 @@ def main() -> None:
     parser.add_argument("--matchers", default="lightglue,mambaglue")
     parser.add_argument("--output", default="runs/sweep_filter_threshold.md")
     args = hom.parse_draw_arguments(parser)
+    presets = {name: hom.matcher_conf(name) for name in args.matchers.split(",")}
     conf = hom.load_conf(hom.DEFAULT_TRAIN_CONF)
     lines = [f"Seed {args.seed}, {args.num_pairs} pairs per condition, 1024 keypoints.", ""]
     header = "| matcher | threshold | PR@3px | correct | matches | AUC@5px | layers |"
     for condition in hom.CONDITIONS:
         _, pairs, _ = hom.held_out_pairs(conf, condition, args.seed, args.num_pairs)
         lines += [f"## {condition}", "", header, "|---|---:|---:|---:|---:|---:|---:|"]
-        nn_runs, _ = hom.run_matcher(matching.confs["nn-ratio"], pairs, "nn-ratio")
+        nn_runs, _ = hom.run_matcher(hom.matcher_conf("nn-ratio"), pairs, "nn-ratio")
         nn = summary_at(pairs, nn_runs, None)
         lines.append(row("nn-ratio", "–", nn))
         target = 100 - (100 - nn["precision"]) / 2
@@ -63,11 +63,9 @@ def main() -> None:
             "| matcher | PR@3px | threshold |",
             "|---|---:|---:|",
         ]
-        for name in args.matchers.split(","):
+        for name, preset in presets.items():
             for label, variant in ((name, {}), (name + hom.FULL_DEPTH_SUFFIX, hom.FULL_DEPTH)):
-                conf_m = merge(
-                    matching.confs[name], {"model": {"model": {**variant, "filter_threshold": -1}}}
-                )
+                conf_m = merge(preset, {"model": {"model": {**variant, "filter_threshold": -1}}})
                 runs, _ = hom.run_matcher(conf_m, pairs, label)
                 for t in THRESHOLDS:
                     lines.append(row(label, f"{t:g}", summary_at(pairs, runs, t)))

@@ -6,6 +6,9 @@ from __future__ import annotations
 import hashlib
 import json
 import math
+import subprocess
+import sys
+from pathlib import Path
 
 import cv2
 import h5py
@@ -141,6 +144,17 @@ def test_conditions_and_variants():
     assert variants["mambaglue"]["model"]["model"]["depth_confidence"] > 0
     with pytest.raises(ValueError, match="nope"):
         ev.matcher_variants(["nope"])
+
+
+@pytest.mark.parametrize("script", ["sweep_filter_threshold.py", "error_by_pair_difficulty.py"])
+def test_diagnostic_scripts_name_an_unknown_preset_before_any_work(script, tmp_path):
+    output = tmp_path / "report.md"
+    path = Path(__file__).parents[1] / "scripts" / script
+    argv = [sys.executable, str(path), "--matchers", "mambaglue,nope", "--output", str(output)]
+    done = subprocess.run(argv, capture_output=True, text=True, timeout=120)
+    assert done.returncode != 0
+    assert "Unknown matcher preset 'nope'" in done.stderr
+    assert not output.exists()
 
 
 def _write_photos(folder, count: int = 3) -> None:

@@ -369,15 +369,20 @@ def exit_test_cost(
 # ---------------------------------------------------------------------------------------------
 # Matchers, as the pipeline builds and calls them
 # ---------------------------------------------------------------------------------------------
+def matcher_conf(name: str) -> dict:
+    """A copy of the matching preset `name`; an unknown name is a ValueError listing the presets."""
+    if name not in matching.confs:
+        raise ValueError(f"Unknown matcher preset {name!r}; known: {sorted(matching.confs)}")
+    return copy.deepcopy(matching.confs[name])
+
+
 def matcher_variants(
     names: list[str], random_weights: bool = False, full_depth: bool = True
 ) -> list[tuple[str, dict]]:
     """(row label, matching conf) for each preset; learned presets also at full depth."""
     variants = []
     for name in names:
-        if name not in matching.confs:
-            raise ValueError(f"Unknown matcher preset {name!r}; known: {sorted(matching.confs)}")
-        conf = copy.deepcopy(matching.confs[name])
+        conf = matcher_conf(name)
         if conf["model"]["name"] != "learned":
             variants.append((name, conf))
             continue
