@@ -45,7 +45,11 @@ def main() -> None:
     parser.add_argument("--matchers", default="lightglue,mambaglue")
     parser.add_argument("--output", default="runs/sweep_filter_threshold.md")
     args = hom.parse_draw_arguments(parser)
-    presets = {name: hom.matcher_conf(name) for name in args.matchers.split(",")}
+    unthresholded = {"model": {"model": {"filter_threshold": -1}}}
+    variants = [
+        (label, merge(variant_conf, unthresholded))
+        for label, variant_conf in hom.matcher_variants(args.matchers.split(","))
+    ]
     conf = hom.load_conf(hom.DEFAULT_TRAIN_CONF)
     lines = [f"Seed {args.seed}, {args.num_pairs} pairs per condition, 1024 keypoints.", ""]
     header = "| matcher | threshold | PR@3px | correct | matches | AUC@5px | layers |"
@@ -63,16 +67,14 @@ def main() -> None:
             "| matcher | PR@3px | threshold |",
             "|---|---:|---:|",
         ]
-        for name, preset in presets.items():
-            for label, variant in ((name, {}), (name + hom.FULL_DEPTH_SUFFIX, hom.FULL_DEPTH)):
-                conf_m = merge(preset, {"model": {"model": {**variant, "filter_threshold": -1}}})
-                runs, _ = hom.run_matcher(conf_m, pairs, label)
-                for t in THRESHOLDS:
-                    lines.append(row(label, f"{t:g}", summary_at(pairs, runs, t)))
-                at = hom.precision_at_count(pairs, runs, nn["correct"])
-                at_nn.append(
-                    f"| {label} | {at[0]:.1f} | {at[1]:.2f} |" if at else f"| {label} | – | – |"
-                )
+        for label, variant_conf in variants:
+            runs, _ = hom.run_matcher(variant_conf, pairs, label)
+            for t in THRESHOLDS:
+                lines.append(row(label, f"{t:g}", summary_at(pairs, runs, t)))
+            at = hom.precision_at_count(pairs, runs, nn["correct"])
+            at_nn.append(
+                f"| {label} | {at[0]:.1f} | {at[1]:.2f} |" if at else f"| {label} | – | – |"
+            )
         lines += [*at_nn, ""]
     print(hom.write_report(lines, Path(args.output)))
 

@@ -605,9 +605,9 @@ def evaluate(
             conf, condition, seed, num_pairs, max_keypoints, photo_dirs, cache_dir
         )
         results[condition], exit_test[condition], records = {}, {}, {}
-        for label, matcher_conf in variants:
+        for label, variant_conf in variants:
             records[label], n_layers = evaluate_matcher(
-                matcher_conf, pairs, estimator, ransac_th, f"{label} {condition}", ransac_seeds
+                variant_conf, pairs, estimator, ransac_th, f"{label} {condition}", ransac_seeds
             )
             summary = summarize(records[label])
             results[condition][label] = {**summary, "n_layers": n_layers}
