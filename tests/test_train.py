@@ -110,8 +110,11 @@ def test_photo_split_shares_no_photo(tmp_path: Path):
     val_set = discover_photos([folder], "val", 34)
     assert train_set and val_set and not set(train_set) & set(val_set)
     assert len(train_set) + len(val_set) == 12
+    (tmp_path / "empty").mkdir()
     with pytest.raises(FileNotFoundError, match="No photos"):
         discover_photos([tmp_path / "empty"], "train", 34)
+    with pytest.raises(FileNotFoundError, match="missing"):
+        discover_photos([folder, tmp_path / "missing"], "train", 34)
 
 
 def test_confidence_metrics_tell_a_constant_head_from_a_ranking_one():

@@ -41,6 +41,12 @@ FEATURE_KEYS = ("keypoints", "descriptors", "scales", "oris")
 def discover_photos(dirs: tuple[str, ...] | list[str], split: str, val_percent: int) -> list[Path]:
     """Photos under `dirs`, deduplicated by content path, assigned to train/val by a hash of
     their file name (the same photo always lands in the same split)."""
+    missing = [str(root) for root in dirs if not Path(root).is_dir()]
+    if missing:  # a missing folder would silently change which photo each pair uses
+        raise FileNotFoundError(
+            f"Photo directories {missing} do not exist; install the training photos with "
+            "`bash scripts/install_training_photos.sh`"
+        )
     found = {}
     for root in dirs:
         for path in sorted(Path(root).rglob("*")):

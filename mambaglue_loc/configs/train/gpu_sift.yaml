@@ -8,6 +8,9 @@
 base: sift.yaml
 data:
   homography:
+    # 48% more training photos than the CPU recipe (scripts/training_photos.txt): on the CPU they
+    # bought half a point by day on one draw (docs/training_log.md); a longer run should use them.
+    photo_dirs: [/usr/share/backgrounds, /usr/share/wallpapers, /usr/local/share/mambaglue-loc/photos]
     train_pairs: 8000  # built in the call: ~4 min on 16 cores at the 0.5 s/pair/core seen here
 stages:
   - name: gpu_matching
