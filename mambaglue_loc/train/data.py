@@ -33,7 +33,6 @@ from .ground_truth import matches_from_depth, matches_from_homography
 
 logger = logging.getLogger(__name__)
 
-PHOTO_DIRS = ("/usr/share/backgrounds", "/usr/share/wallpapers")
 PHOTO_SUFFIXES = (".jpg", ".jpeg", ".png")
 FEATURE_KEYS = ("keypoints", "descriptors", "scales", "oris")
 
