@@ -11,6 +11,7 @@ import cv2
 import numpy as np
 import pytest
 import torch
+import yaml
 
 from mambaglue_loc.models import MambaGlue
 from mambaglue_loc.models.mambaglue import PRESETS
@@ -19,6 +20,7 @@ from mambaglue_loc.train.data import CachedPairs, cache_paths, discover_photos
 from mambaglue_loc.train.ground_truth import IGNORE, UNMATCHABLE, matches_from_homography
 from mambaglue_loc.train.losses import assignment_nll, confidence_loss, ranking_auc
 from mambaglue_loc.train.trainer import load_conf, stage_data_conf, train
+from mambaglue_loc.train.trainer import main as train_cli
 
 
 def write_photos(folder: Path, count: int = 6) -> Path:
@@ -171,7 +173,9 @@ def test_tiny_training_lowers_the_loss_and_resumes(tmp_path: Path):
     one_stage = conf | {"stages": conf["stages"][:1]}
     uninterrupted, resumed = tmp_path / "uninterrupted", tmp_path / "resumed"
     train(one_stage, uninterrupted)
-    assert train(one_stage, resumed, stop_after=5) is None
+    (tmp_path / "one_stage.yaml").write_text(yaml.safe_dump(one_stage))
+    stop_early = ["--conf", str(tmp_path / "one_stage.yaml"), "--output", str(resumed)]
+    assert train_cli([*stop_early, "--stop_at", "5"]) is None
     assert torch.load(resumed / "checkpoint.pth", weights_only=False)["step"] == 5
     train(one_stage, resumed, resume=True)
     rows = (resumed / "metrics.csv").read_text().splitlines()[1:]

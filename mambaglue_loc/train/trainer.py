@@ -391,7 +391,7 @@ def train(
     return export_weights(model, output / "weights.pth")
 
 
-def main(argv: list[str] | None = None) -> Path:
+def main(argv: list[str] | None = None) -> Path | None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     parser.add_argument(
         "--conf",
@@ -409,6 +409,13 @@ def main(argv: list[str] | None = None) -> Path:
         help="stop (with a checkpoint) after this wall time; --resume goes on",
     )
     parser.add_argument(
+        "--stop_at",
+        type=int,
+        default=None,
+        help="stop (with a checkpoint) at this global step, e.g. where a branch starts; "
+        "--resume goes on",
+    )
+    parser.add_argument(
         "--set",
         dest="overrides",
         nargs="*",
@@ -420,4 +427,11 @@ def main(argv: list[str] | None = None) -> Path:
     if args.threads:
         torch.set_num_threads(args.threads)
     conf = load_conf(args.conf, args.overrides)
-    return train(conf, args.output, args.resume, args.device, max_minutes=args.max_minutes)
+    return train(
+        conf,
+        args.output,
+        args.resume,
+        args.device,
+        stop_after=args.stop_at,
+        max_minutes=args.max_minutes,
+    )
