@@ -174,8 +174,11 @@ def test_tiny_training_lowers_the_loss_and_resumes(tmp_path: Path):
     uninterrupted, resumed = tmp_path / "uninterrupted", tmp_path / "resumed"
     train(one_stage, uninterrupted)
     (tmp_path / "one_stage.yaml").write_text(yaml.safe_dump(one_stage))
-    stop_early = ["--conf", str(tmp_path / "one_stage.yaml"), "--output", str(resumed)]
-    assert train_cli([*stop_early, "--stop_at", "5"]) is None
+    cli = ["--conf", str(tmp_path / "one_stage.yaml"), "--output", str(resumed)]
+    assert train_cli([*cli, "--stop_at", "5"]) is None
+    assert torch.load(resumed / "checkpoint.pth", weights_only=False)["step"] == 5
+    with pytest.raises(ValueError, match="Cannot stop at step 5: the run in .* is at step 5"):
+        train_cli([*cli, "--resume", "--stop_at", "5"])  # passed: it would train to the end
     assert torch.load(resumed / "checkpoint.pth", weights_only=False)["step"] == 5
     train(one_stage, resumed, resume=True)
     rows = (resumed / "metrics.csv").read_text().splitlines()[1:]

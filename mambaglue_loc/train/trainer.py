@@ -287,6 +287,13 @@ def train(
         logger.info("Resuming %s at step %d", output, step)
     elif resume:
         logger.info("No checkpoint in %s: starting from scratch", output)
+    total = sum(s["steps"] for s in conf["stages"])
+    if stop_after is not None and not step < stop_after <= total:
+        # past it the run would never stop there and would silently train to the end
+        raise ValueError(
+            f"Cannot stop at step {stop_after}: the run in {output} is at step {step} and its "
+            f"stages end at step {total}"
+        )
     if step == 0 and conf.get("init_weights"):  # fine-tuning: trained weights, not the init
         model.load_weights(conf["init_weights"])
         logger.info("Starting from the weights %s", conf["init_weights"])
@@ -314,7 +321,6 @@ def train(
             }
         return datasets[key][split]
 
-    total = sum(s["steps"] for s in conf["stages"])
     progress = tqdm(total=total, initial=step, desc=output.name, smoothing=0.05)
     stage_start = 0
     for stage in conf["stages"]:
