@@ -180,6 +180,11 @@ def test_tiny_training_lowers_the_loss_and_resumes(tmp_path: Path):
     with pytest.raises(ValueError, match="Cannot stop at step 5: the run in .* is at step 5"):
         train_cli([*cli, "--resume", "--stop_at", "5"])  # passed: it would train to the end
     assert torch.load(resumed / "checkpoint.pth", weights_only=False)["step"] == 5
+    never_reached = tmp_path / "never_reached"
+    with pytest.raises(ValueError, match="Cannot stop at step 13: .* stages end at step 12"):
+        train_cli(["--conf", str(tmp_path / "one_stage.yaml"), "--output", str(never_reached),
+                   "--stop_at", "13"])  # fmt: skip
+    assert not never_reached.exists()  # refused before anything was written
     train(one_stage, resumed, resume=True)
     rows = (resumed / "metrics.csv").read_text().splitlines()[1:]
     steps = [int(r.split(",")[0]) for r in rows if ",train,loss," in r]

@@ -274,7 +274,6 @@ def train(
     or None when it stopped early (at global step `stop_after` or after `max_minutes`) with a
     checkpoint that `resume=True` continues from."""
     deadline = None if max_minutes is None else time.monotonic() + 60 * max_minutes
-    output.mkdir(parents=True, exist_ok=True)
     device = torch.device(device or ("cuda" if torch.cuda.is_available() else "cpu"))
     checkpoint_path = output / "checkpoint.pth"
     torch.manual_seed(conf["seed"])
@@ -297,6 +296,7 @@ def train(
     if step == 0 and conf.get("init_weights"):  # fine-tuning: trained weights, not the init
         model.load_weights(conf["init_weights"])
         logger.info("Starting from the weights %s", conf["init_weights"])
+    output.mkdir(parents=True, exist_ok=True)  # only now: a refused run leaves nothing behind
     with open(output / "conf.yaml", "w") as f:
         yaml.safe_dump(conf, f, sort_keys=False)
     log = MetricsLog(output, step if resume else None)
