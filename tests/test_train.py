@@ -106,6 +106,20 @@ def test_orientation_picks_the_consistent_duplicate_and_vetoes_the_rest():
         matches_from_homography(kpts0, kpts1, H, (640, 480), (640, 480), 3.0, 5.0, None, None, 30.0)
 
 
+@pytest.mark.parametrize("recipe", ["sift", "sift_long"])
+def test_the_shipped_pair_trains_on_the_same_data_steps_and_seed(recipe: str):
+    """The model card's fair comparison: each LightGlue recipe is its MambaGlue twin's, but for
+    the preset and the weights it starts from."""
+    confs = {
+        preset: load_conf(CONFIG_DIR / "train" / f"{preset}_{recipe}.yaml")
+        for preset in ("mambaglue", "lightglue")
+    }
+    for preset, conf in confs.items():
+        assert conf["model"].pop("preset") == preset
+        assert preset in str(conf.pop("init_weights", preset))  # its own weights, if any
+    assert confs["mambaglue"] == confs["lightglue"]
+
+
 def test_photo_split_shares_no_photo(tmp_path: Path):
     folder = write_photos(tmp_path / "photos", count=12)
     train_set = discover_photos([folder], "train", 34)

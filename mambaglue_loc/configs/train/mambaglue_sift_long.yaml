@@ -1,11 +1,13 @@
-# A probe, not the shipped weights (docs/training_log.md, "The long chain's recipe, run again"):
+# Stages 31-32 of the shipped weights (docs/model_card.md): one cosine schedule of the long
+# chain's recipe (docs/training_log.md), sized for one session on 2 cores, from the step-23,900
+# weights that mambaglue_sift.yaml's thirty stages end with:
 #   python -m mambaglue_loc.train --conf configs/train/mambaglue_sift_long.yaml \
 #       --output runs/mambaglue_sift_long --threads 2
-# One cosine schedule of the long chain's recipe from the step-23,900 weights, sized for one
-# session on 2 cores. The chain itself lived in the ignored runs/ and was lost with it.
 base: sift.yaml
 seed: 3  # new pair draws (seeds 0-2 made the earlier caches)
-init_weights: mambaglue_sift  # step 23,900: `git show aeeee1a:mambaglue_loc/weights/mambaglue_sift.pth`
+# What mambaglue_sift.yaml's run ends with: the same weights as
+# `git show aeeee1a:mambaglue_loc/weights/mambaglue_sift.pth`
+init_weights: runs/mambaglue_sift/weights.pth
 cache_workers: 2
 model:
   preset: mambaglue
