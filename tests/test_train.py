@@ -107,7 +107,7 @@ def test_orientation_picks_the_consistent_duplicate_and_vetoes_the_rest():
 
 
 @pytest.mark.parametrize("recipe", ["sift", "sift_long", "sift_long2"])
-def test_the_shipped_pair_trains_on_the_same_data_steps_and_seed(recipe: str):
+def test_each_lightglue_recipe_trains_on_its_twins_data_steps_and_seed(recipe: str):
     """The model card's fair comparison: each LightGlue recipe is its MambaGlue twin's, but for
     the preset and the weights it starts from."""
     confs = {
