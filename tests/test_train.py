@@ -106,7 +106,12 @@ def test_orientation_picks_the_consistent_duplicate_and_vetoes_the_rest():
         matches_from_homography(kpts0, kpts1, H, (640, 480), (640, 480), 3.0, 5.0, None, None, 30.0)
 
 
-@pytest.mark.parametrize("recipe", ["sift", "sift_long", "sift_long2"])
+TWIN_RECIPES = sorted(
+    path.stem.removeprefix("lightglue_") for path in (CONFIG_DIR / "train").glob("lightglue_*.yaml")
+)
+
+
+@pytest.mark.parametrize("recipe", TWIN_RECIPES)
 def test_each_lightglue_recipe_trains_on_its_twins_data_steps_and_seed(recipe: str):
     """The model card's fair comparison: each LightGlue recipe is its MambaGlue twin's, but for
     the preset and the weights it starts from."""
