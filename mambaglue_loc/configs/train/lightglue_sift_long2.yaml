@@ -1,5 +1,5 @@
-# The LightGlue preset's twin of the twentieth probe: mambaglue_sift_long2.yaml's data, steps
-# and seed, from the shipped step-27,500 weights of lightglue_sift_long.yaml's run:
+# Stages 33-34 of the shipped LightGlue preset: mambaglue_sift_long2.yaml's data, steps and
+# seed, from the step-27,500 weights of lightglue_sift_long.yaml's run:
 #   python -m mambaglue_loc.train --conf configs/train/lightglue_sift_long2.yaml \
 #       --output runs/lightglue_sift_long2 --threads 2
 base: mambaglue_sift_long2.yaml

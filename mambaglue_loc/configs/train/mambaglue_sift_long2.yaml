@@ -1,5 +1,5 @@
-# A probe, not the shipped weights (docs/training_log.md, "Stages 31-32's recipe again, on new
-# pairs"): the shipped step-27,500 weights continued by stages 31-32's recipe on 8,000 new pairs:
+# Stages 33-34 of the shipped weights (docs/model_card.md): stages 31-32's recipe again, on
+# 8,000 new pairs, from the step-27,500 weights that mambaglue_sift_long.yaml's run ends with:
 #   python -m mambaglue_loc.train --conf configs/train/mambaglue_sift_long2.yaml \
 #       --output runs/mambaglue_sift_long2 --threads 2
 base: mambaglue_sift_long.yaml
