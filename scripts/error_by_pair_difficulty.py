@@ -12,7 +12,8 @@ sweep's draw by default) are binned by NN-ratio's precision on them. For each le
 - the pairs the cut leaves with no match;
 - correct matches per pair, and the median of the pair's labelled matches (the training
   labels: mutual nearest keypoints within 3 px, orientations consistent), which says whether
-  correct matches were there to be found.
+  correct matches were there to be found, beside the median of the labels that chance alone
+  makes: those of the ground truth displaced by about 47 px (the mean over four directions).
 `--keep_best K` adds rows where each pair keeps at least its K best-scoring mutual matches
 whatever the threshold: whether a rule that never empties a pair would close the gap.
 """
@@ -31,14 +32,23 @@ from mambaglue_loc.train.data import homography_labels
 BINS = ((0.0, 0.0), (0.0, 0.5), (0.5, 0.8), (0.8, 0.95), (0.95, 1.0))  # (lo, hi]; first: == 0
 
 
-def labelled_matches(pairs: list, data_conf: dict) -> np.ndarray:
-    """How many training-label matches each pair has."""
-    counts = []
+CHANCE_SHIFTS = ((40, 25), (-35, 30), (30, -40), (-25, -35))  # pixels in image 1
+
+
+def labelled_matches(pairs: list, data_conf: dict) -> tuple[np.ndarray, np.ndarray]:
+    """How many training-label matches each pair has, and how many it has by chance: under
+    the ground truth shifted by `CHANCE_SHIFTS` (mean), where every label is a coincidence."""
+    counts, chance = [], []
     for feats0, feats1, H_gt in pairs:
         size = tuple(int(v) for v in feats0["image_size"])
-        gt0, _ = homography_labels(feats0, feats1, H_gt, size, data_conf)
-        counts.append(int((gt0 >= 0).sum()))
-    return np.array(counts)
+        shifted = []
+        for dx, dy in ((0, 0), *CHANCE_SHIFTS):
+            shift = np.array([[1.0, 0.0, dx], [0.0, 1.0, dy], [0.0, 0.0, 1.0]])
+            gt0, _ = homography_labels(feats0, feats1, shift @ H_gt, size, data_conf)
+            shifted.append(int((gt0 >= 0).sum()))
+        counts.append(shifted[0])
+        chance.append(np.mean(shifted[1:]))
+    return np.array(counts), np.array(chance)
 
 
 def keep_best(runs: list[dict], threshold: float, k: int) -> list[dict]:
@@ -55,12 +65,15 @@ def keep_best(runs: list[dict], threshold: float, k: int) -> list[dict]:
     return out
 
 
-def rows(label: str, counts: np.ndarray, bins: list[np.ndarray], labels: np.ndarray) -> list[str]:
+def rows(
+    label: str, counts: np.ndarray, bins: list[np.ndarray], labels: tuple[np.ndarray, np.ndarray]
+) -> list[str]:
     prec = hom.pair_precision(counts)
+    real, chance = labels
     out = [
         f"| {label} | all | {len(prec)} | {100 * prec.mean():.1f} | {100 * (1 - prec.mean()):.1f}"
         f" | {int((counts[:, 1] == 0).sum())} | {counts[:, 0].mean():.1f} |"
-        f" {np.median(labels):.0f} |"
+        f" {np.median(real):.0f} | {np.median(chance):.0f} |"
     ]
     for (lo, hi), sel in zip(BINS, bins, strict=True):
         if not sel.any():
@@ -70,7 +83,7 @@ def rows(label: str, counts: np.ndarray, bins: list[np.ndarray], labels: np.ndar
             f"| {label} | {name} | {int(sel.sum())} | {100 * prec[sel].mean():.1f} |"
             f" {100 * (1 - prec[sel]).sum() / len(prec):.1f} |"
             f" {int((counts[sel, 1] == 0).sum())} | {counts[sel, 0].mean():.1f} |"
-            f" {np.median(labels[sel]):.0f} |"
+            f" {np.median(real[sel]):.0f} | {np.median(chance[sel]):.0f} |"
         )
     return out
 
@@ -87,7 +100,7 @@ def main() -> None:
     thresholds = [float(t) for t in args.thresholds.split(",")]
     header = (
         "| matcher | NN-ratio's precision | pairs | PR@3px | error points | no match |"
-        " correct | labelled matches (median) |"
+        " correct | labelled matches (median) | by chance (median) |"
     )
     lines = [f"Seed {args.seed}, {args.num_pairs} pairs per condition, 1024 keypoints.", ""]
     for condition in hom.CONDITIONS:
@@ -97,7 +110,7 @@ def main() -> None:
         nn_counts = hom.match_counts(pairs, nn_runs)
         nn = hom.pair_precision(nn_counts)
         bins = [(nn == 0) if hi == 0 else (nn > lo) & (nn <= hi) for lo, hi in BINS]
-        lines += [f"## {condition}", "", header, "|---|---|---:|---:|---:|---:|---:|---:|"]
+        lines += [f"## {condition}", "", header, "|---|---|---:|---:|---:|---:|---:|---:|---:|"]
         lines += rows("nn-ratio", nn_counts, bins, labels)
         for name, preset in presets.items():
             conf_m = merge(preset, {"model": {"model": {"filter_threshold": -1}}})

@@ -19,7 +19,13 @@ from mambaglue_loc.presets import CONFIG_DIR
 from mambaglue_loc.train.data import CachedPairs, cache_paths, discover_photos
 from mambaglue_loc.train.ground_truth import IGNORE, UNMATCHABLE, matches_from_homography
 from mambaglue_loc.train.losses import assignment_nll, confidence_loss, ranking_auc
-from mambaglue_loc.train.trainer import load_conf, stage_data_conf, train
+from mambaglue_loc.train.trainer import (
+    build_model,
+    export_weights,
+    load_conf,
+    stage_data_conf,
+    train,
+)
 from mambaglue_loc.train.trainer import main as train_cli
 
 
@@ -312,3 +318,42 @@ def test_gpu_script_packs_photos_and_trains_both_presets_the_same_steps(tmp_path
         assert (output / f"{preset}_curves.png").stat().st_size > 0
         rows = (output / f"{preset}_metrics.csv").read_text().splitlines()
         assert any(",gpu_confidence,val," in r for r in rows)
+
+
+def test_hard_pair_mining_keeps_the_highest_scoring_pairs_whole(tmp_path: Path):
+    """scripts/mine_hard_pairs.py: the conf's train cache holds the pool's pairs of highest
+    NLL, highest first, copied whole; its validation cache is the pool's."""
+    photos = write_photos(tmp_path / "photos")
+    tiny = [
+        f"cache_dir={tmp_path / 'hard'}",
+        "cache_shards=1",
+        f"data.homography.photo_dirs=[{photos}]",
+        *TINY_DATA_AND_MODEL,
+        "data.homography.train_pairs=2",  # kept of the pool
+        "precision=fp32",
+    ]
+    long_recipe = CONFIG_DIR / "train" / "mambaglue_sift_long.yaml"
+    conf = load_conf(long_recipe, tiny)
+    weights = export_weights(build_model(conf["model"]), tmp_path / "weights.pth")
+    script = Path(__file__).parents[1] / "scripts" / "mine_hard_pairs.py"
+    subprocess.run(
+        [sys.executable, str(script), "--conf", str(long_recipe),
+         "--weights", str(weights), "--pool", "4", "--pool_cache_dir", str(tmp_path / "pool"),
+         "--threads", "1", "--set", *tiny],
+        check=True, timeout=300,
+    )  # fmt: skip
+    mined = json.loads((tmp_path / "hard" / "mined.json").read_text())
+    nll = np.array(mined["pool_scores"]["nll"])
+    assert len(nll) == 4 and mined["kept_pool_indices"] == list(np.argsort(-nll)[:2])
+    pool_conf = load_conf(long_recipe, [*tiny, f"cache_dir={tmp_path / 'pool'}"])
+    pool = CachedPairs(cache_paths(pool_conf, "homography", "train"), 64)
+    hard = CachedPairs(cache_paths(conf, "homography", "train"), 64)
+    assert len(hard) == 2
+    for new, old in enumerate(mined["kept_pool_indices"]):
+        a, b = hard[new], pool[old]
+        assert torch.equal(a["gt_matches0"], b["gt_matches0"])
+        assert torch.equal(a["image1"]["descriptors"], b["image1"]["descriptors"])
+    for source, copy in zip(cache_paths(pool_conf, "homography", "val"),
+                            cache_paths(conf, "homography", "val"), strict=True):  # fmt: skip
+        assert copy.read_bytes() == source.read_bytes()
+    assert not list((tmp_path / "hard").glob("*.partial"))
