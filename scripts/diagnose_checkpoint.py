@@ -22,7 +22,7 @@ from mambaglue_loc.matchers.nearest_neighbor import NearestNeighbor
 from mambaglue_loc.models.mambaglue import filter_matches
 from mambaglue_loc.train.data import CachedPairs, cache_paths
 from mambaglue_loc.train.losses import ranking_auc
-from mambaglue_loc.train.trainer import build_model, collate, load_conf
+from mambaglue_loc.train.trainer import build_model, load_conf, ordered_batches
 
 THRESHOLDS = (0.05, 0.1, 0.2, 0.3)
 
@@ -62,10 +62,7 @@ def main() -> None:
     nn_ratio = NearestNeighbor({"mutual_check": True, "ratio_threshold": 0.8})
     stats, reference, matchability = {}, [], []
     with torch.no_grad():
-        for start in range(0, len(pairs), args.batch_size):
-            batch = collate(
-                [pairs[i] for i in range(start, min(start + args.batch_size, len(pairs)))]
-            )
+        for batch in ordered_batches(pairs, args.batch_size):
             outputs = model(batch)
             for p in range(len(batch["H_1from0"])):
                 d0, d1 = (batch[f"image{i}"]["descriptors"][p].T for i in (0, 1))

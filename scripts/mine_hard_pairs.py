@@ -17,6 +17,7 @@ from __future__ import annotations
 import argparse
 import json
 import logging
+import math
 import shutil
 from pathlib import Path
 
@@ -28,7 +29,7 @@ from tqdm import tqdm
 from mambaglue_loc.precision import autocast
 from mambaglue_loc.train.data import CachedPairs, build_caches, cache_paths
 from mambaglue_loc.train.losses import assignment_nll
-from mambaglue_loc.train.trainer import build_model, collate, load_conf
+from mambaglue_loc.train.trainer import build_model, load_conf, ordered_batches
 
 KIND = "homography"
 
@@ -41,8 +42,8 @@ def pair_nll(
     labelled matches alone (`nll_pos`)."""
     model.train()  # the training outputs: every layer, no pruning (no dropout in the model)
     scores: dict[str, list] = {"nll": [], "nll_pos": []}
-    for start in tqdm(range(0, len(dataset), 8), desc="pair NLL"):
-        batch = collate([dataset[i] for i in range(start, min(start + 8, len(dataset)))])
+    batches = ordered_batches(dataset, 8)
+    for batch in tqdm(batches, total=math.ceil(len(dataset) / 8), desc="pair NLL"):
         with autocast("cpu", precision):
             outputs = model(batch)
         nll, terms = assignment_nll(
@@ -98,6 +99,12 @@ def main() -> None:
             f"data.{KIND}.train_pairs={args.pool}",
         ],
     )
+    if Path(args.pool_cache_dir).resolve() == Path(conf["cache_dir"]).resolve():
+        # the two caches share a name there: writing the kept pairs would destroy the pool
+        raise ValueError(
+            f"--pool_cache_dir {args.pool_cache_dir} is the conf's own cache_dir; the pool and "
+            "the mined cache need folders of their own"
+        )
     build_caches(pool_conf, [KIND], conf.get("cache_workers", 1))
     model = build_model(conf["model"])
     model.load_weights(args.weights)
@@ -126,7 +133,8 @@ def main() -> None:
         "pool_scores": {k: v.round(4).tolist() for k, v in scores.items()},
     }
     out = Path(conf["cache_dir"]) / "mined.json"
-    out.write_text(json.dumps(summary))
+    out.with_suffix(".partial").write_text(json.dumps(summary))
+    out.with_suffix(".partial").rename(out)
     logging.info(
         "Kept %d of %d pairs: NLL %.3f (pool %.3f), validation NLL %.3f; %s",
         keep,

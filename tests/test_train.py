@@ -336,6 +336,13 @@ def test_hard_pair_mining_keeps_the_highest_scoring_pairs_whole(tmp_path: Path):
     conf = load_conf(long_recipe, tiny)
     weights = export_weights(build_model(conf["model"]), tmp_path / "weights.pth")
     script = Path(__file__).parents[1] / "scripts" / "mine_hard_pairs.py"
+    same_folder = subprocess.run(
+        [sys.executable, str(script), "--conf", str(long_recipe), "--weights", str(weights),
+         "--pool", "4", "--pool_cache_dir", str(tmp_path / "hard"), "--set", *tiny],
+        capture_output=True, text=True, timeout=300,
+    )  # fmt: skip
+    assert same_folder.returncode != 0 and "is the conf's own cache_dir" in same_folder.stderr
+    assert not (tmp_path / "hard").exists()
     subprocess.run(
         [sys.executable, str(script), "--conf", str(long_recipe),
          "--weights", str(weights), "--pool", "4", "--pool_cache_dir", str(tmp_path / "pool"),

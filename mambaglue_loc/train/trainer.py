@@ -18,6 +18,7 @@ import logging
 import math
 import os
 import time
+from collections.abc import Iterator
 from pathlib import Path
 
 import torch
@@ -84,6 +85,13 @@ def to_device(batch, device):
     return batch.to(device)
 
 
+def ordered_batches(dataset, batch_size: int) -> Iterator[dict]:
+    """The items of `dataset` in order, collated `batch_size` at a time (the last batch may be
+    smaller): how validation and the diagnostics read a whole split."""
+    for start in range(0, len(dataset), batch_size):
+        yield collate([dataset[i] for i in range(start, min(start + batch_size, len(dataset)))])
+
+
 def batch_indices(seed: int, step: int, batch_size: int, size: int) -> list[int]:
     """Indices of the batch at a stage-local step: epochs of seeded permutations."""
     start = step * batch_size
@@ -131,11 +139,8 @@ def validate(model, dataset, conf: dict, device, loss_fn) -> dict:
     totals: dict[str, float] = {}
     batch_size = conf.get("val_batch_size", 8)
     count = 0
-    for start in range(0, len(dataset), batch_size):
-        batch = to_device(
-            collate([dataset[i] for i in range(start, min(start + batch_size, len(dataset)))]),
-            device,
-        )
+    for batch in ordered_batches(dataset, batch_size):
+        batch = to_device(batch, device)
         with autocast(device, conf["precision"]):
             outputs = model(batch)
         _, metrics = loss_fn(outputs, batch)
