@@ -4,6 +4,7 @@ the command end to end on photos drawn here (no wallpaper packages needed)."""
 from __future__ import annotations
 
 import hashlib
+import importlib.util
 import json
 import math
 import subprocess
@@ -155,6 +156,27 @@ def test_diagnostic_scripts_name_an_unknown_preset_before_any_work(script, tmp_p
     assert done.returncode != 0
     assert "Unknown matcher preset 'nope'" in done.stderr
     assert not output.exists()
+
+
+def test_descriptor_ranks_count_the_more_similar_descriptors_on_each_side():
+    """scripts/error_by_pair_difficulty.py's descriptor column, against a brute-force count."""
+    path = Path(__file__).parents[1] / "scripts" / "error_by_pair_difficulty.py"
+    spec = importlib.util.spec_from_file_location("error_by_pair_difficulty", path)
+    script = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(script)
+    rng = np.random.default_rng(0)
+    d1 = rng.normal(size=(12, 8))  # N1 x D
+    d0 = np.concatenate([d1[[3]] + 0.01 * rng.normal(size=(1, 8)), rng.normal(size=(2, 8))])
+    gt0 = np.array([3, 7, -1])  # point 0's partner is its near copy; point 1's is arbitrary
+    rank0, rank1 = script.descriptor_ranks({"descriptors": d0.T}, {"descriptors": d1.T}, gt0)
+    assert rank0[0] == 0 and rank1[0] == 0 and len(rank0) == 2
+
+    def unit(d):
+        return d / np.linalg.norm(d, axis=1, keepdims=True)
+
+    sim = unit(d0) @ unit(d1).T
+    assert rank0[1] == sorted(-sim[1]).index(-sim[1, 7])
+    assert rank1[1] == sorted(-sim[:, 7]).index(-sim[1, 7])
 
 
 def _write_photos(folder, count: int = 3) -> None:
