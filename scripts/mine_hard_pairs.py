@@ -15,6 +15,7 @@ cache (`cache_dir`), beside a copy of the pool's validation cache. CONF then tra
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
 import logging
 import math
@@ -26,6 +27,7 @@ import numpy as np
 import torch
 from tqdm import tqdm
 
+from mambaglue_loc.io import atomic_output, write_text_atomic
 from mambaglue_loc.precision import autocast
 from mambaglue_loc.train.data import CachedPairs, build_caches, cache_paths
 from mambaglue_loc.train.losses import assignment_nll
@@ -59,22 +61,15 @@ def pair_nll(
 
 def write_subset(sources: list[Path], keys: list[tuple[int, int]], chosen, targets: list[Path]):
     """Copy the pairs `chosen` (indices into `keys`, pairs of (pair index, shard)) into the
-    shard files `targets`, renumbered 0, 1, ... in that order."""
-    partial = [t.with_suffix(".partial") for t in targets]
-    for t in partial:
-        t.parent.mkdir(parents=True, exist_ok=True)
-        t.unlink(missing_ok=True)
-    files = [h5py.File(p, "r") for p in sources]
-    outs = [h5py.File(p, "w") for p in partial]
-    try:
+    shard files `targets`, renumbered 0, 1, ... in that order; each shard appears whole or
+    not at all."""
+    with contextlib.ExitStack() as stack:  # closes the files first, then moves them in place
+        partial = [stack.enter_context(atomic_output(t)) for t in targets]
+        files = [stack.enter_context(h5py.File(p, "r")) for p in sources]
+        outs = [stack.enter_context(h5py.File(p, "w")) for p in partial]
         for new, index in enumerate(chosen):
             key, shard = keys[index]
             files[shard].copy(files[shard][str(key)], outs[new % len(outs)], name=str(new))
-    finally:
-        for f in files + outs:
-            f.close()
-    for p, t in zip(partial, targets, strict=True):
-        p.rename(t)
 
 
 def main() -> None:
@@ -120,8 +115,8 @@ def main() -> None:
 
     write_subset(pool.paths, pool.keys, chosen, cache_paths(conf, KIND, "train"))
     for source, target in zip(val.paths, cache_paths(conf, KIND, "val"), strict=True):
-        shutil.copyfile(source, target.with_suffix(".partial"))
-        target.with_suffix(".partial").rename(target)
+        with atomic_output(target) as partial:
+            shutil.copyfile(source, partial)
     summary = {
         "pool": args.pool,
         "kept": keep,
@@ -132,9 +127,7 @@ def main() -> None:
         "kept_pool_indices": [pool.keys[i][0] for i in chosen],
         "pool_scores": {k: v.round(4).tolist() for k, v in scores.items()},
     }
-    out = Path(conf["cache_dir"]) / "mined.json"
-    out.with_suffix(".partial").write_text(json.dumps(summary))
-    out.with_suffix(".partial").rename(out)
+    out = write_text_atomic(Path(conf["cache_dir"]) / "mined.json", json.dumps(summary))
     logging.info(
         "Kept %d of %d pairs: NLL %.3f (pool %.3f), validation NLL %.3f; %s",
         keep,

@@ -364,3 +364,4 @@ def test_hard_pair_mining_keeps_the_highest_scoring_pairs_whole(tmp_path: Path):
                             cache_paths(conf, "homography", "val"), strict=True):  # fmt: skip
         assert copy.read_bytes() == source.read_bytes()
     assert not list((tmp_path / "hard").glob("*.partial"))
+    assert not list((tmp_path / "hard").glob(".*.tmp"))  # atomic_output's temporary files
