@@ -6,7 +6,11 @@ import pytest
 import torch
 
 from mambaglue_loc.models import LightGlue, MambaGlue
-from mambaglue_loc.models.mambaglue import descriptor_pooling, hilbert_index
+from mambaglue_loc.models.mambaglue import (
+    LearnableFourierPositionalEncoding,
+    descriptor_pooling,
+    hilbert_index,
+)
 from mambaglue_loc.models.scan import linear_recurrence, selective_scan, selective_scan_reference
 from mambaglue_loc.train.trainer import export_weights
 
@@ -90,6 +94,35 @@ def test_architecture_of_the_two_presets():
     assert [(m.in_features, m.out_features) for m in deep] == [(64, 32), (32, 16), (16, 1)]
     assert isinstance(light.confidence[0].net, torch.nn.Linear)
     assert len(mamba.confidence) == SMALL["n_layers"] - 1
+
+
+@pytest.mark.parametrize("m,n,padded", [(30, 30, False), (30, 21, False), (30, 30, True)])
+def test_mixer_equals_its_definition_per_image(m, n, padded):
+    """The mixer folds the branch's output linears into its MLP and scans both images as one
+    batch; per image it must still be x + MLP([x | s | Linear(Scan(f(x))) | Linear(f(x))])."""
+    torch.manual_seed(0)
+    mixer = MambaGlue(**SMALL).layers[0].mixer
+    torch.nn.init.normal_(mixer.ffn[-1].weight, std=0.1)  # not the identity it starts as
+    x0, x1 = torch.randn(2, m, 64), torch.randn(2, n, 64)
+    encoding = LearnableFourierPositionalEncoding(5, 32)
+    enc0, enc1 = encoding(torch.randn(2, m, 5)), encoding(torch.randn(2, n, 5))
+    mask0 = mask1 = None
+    if padded:  # padding at the end of the second pair, as the model lays out batches
+        mask0 = torch.ones(2, m, dtype=torch.bool)
+        mask1 = torch.ones(2, n, dtype=torch.bool)
+        mask0[1, 20:], mask1[1, 12:] = False, False
+
+    def definition(x, enc, mask):
+        scanned, u = mixer.mamba(x, mask)
+        message = [mixer.attention(x, enc, mask), mixer.mamba.out_y(scanned), mixer.mamba.out_z(u)]
+        return x + mixer.ffn(torch.cat([x, *message], -1))
+
+    for grad in (False, True):  # the chunked scan (inference) and the recursion (training)
+        with torch.set_grad_enabled(grad):
+            out0, out1 = mixer(x0, x1, enc0, enc1, mask0, mask1)
+            for out, x, enc, mask in ((out0, x0, enc0, mask0), (out1, x1, enc1, mask1)):
+                valid = slice(None) if mask is None else mask
+                torch.testing.assert_close(out[valid], definition(x, enc, mask)[valid])
 
 
 def test_shapes_and_batch_padding_match_single_pairs():

@@ -192,6 +192,9 @@ class SelfAttention(nn.Module):
 class MambaBranch(nn.Module):
     """Branch (iii): f(x) = SiLU(Conv1d(Linear(d -> d/2)(x))) over the token sequence;
     y = Linear(d/2 -> d)(Scan(f(x))) with a selective scan, z = Linear(d/2 -> d)(f(x)).
+
+    `forward` stops before the two output linears and returns Scan(f(x)) and f(x): the update
+    MLP's first linear reads y and z, so the mixer folds `out_y` and `out_z` into it.
     """
 
     def __init__(self, dim: int, d_state: int, conv_kernel: int):
@@ -219,11 +222,33 @@ class MambaBranch(nn.Module):
         dt, B, C = self.x_proj(u).split([self.dt_rank, *(2 * [self.A_log.shape[1]])], dim=-1)
         delta = F.softplus(self.dt_proj(dt))
         scanned = selective_scan(u, delta, -torch.exp(self.A_log), B, C, self.D).to(u.dtype)
-        return self.out_y(scanned), self.out_z(u)
+        return scanned, u
+
+    def pair(self, x0, x1, mask0, mask1) -> tuple[tuple[torch.Tensor, ...], ...]:
+        """`forward` on both images as one batch: half the (small, many) scan ops.
+
+        The shorter sequence is padded at its end, with its padding masked. Exact: the scan is
+        causal, and the masked padding is zero where the convolution reads it, as its own
+        zero padding would be.
+        """
+        b, m, n = x0.shape[0], x0.shape[1], x1.shape[1]
+        if m == n and mask0 is None and mask1 is None:
+            outputs = self(torch.cat([x0, x1]), None)
+        else:
+            length = max(m, n)
+
+            def padded(x, mask):
+                valid = x.new_ones(x.shape[:2], dtype=torch.bool) if mask is None else mask
+                pad = length - x.shape[1]
+                return F.pad(x, (0, 0, 0, pad)), F.pad(valid, (0, pad))
+
+            (x0, mask0), (x1, mask1) = padded(x0, mask0), padded(x1, mask1)
+            outputs = self(torch.cat([x0, x1]), torch.cat([mask0, mask1]))
+        return tuple(t[:b, :m] for t in outputs), tuple(t[b:, :n] for t in outputs)
 
 
 class Mixer(nn.Module):
-    """Self-mixing of one image's states; `mamba=False` is LightGlue's self-attention block."""
+    """Self-mixing of each image's states; `mamba=False` is LightGlue's self-attention block."""
 
     def __init__(self, dim: int, num_heads: int, mamba: bool, d_state: int, conv_kernel: int):
         super().__init__()
@@ -231,12 +256,27 @@ class Mixer(nn.Module):
         self.mamba = MambaBranch(dim, d_state, conv_kernel) if mamba else None
         self.ffn = feed_forward((4 if mamba else 2) * dim, dim)
 
-    def forward(self, x: torch.Tensor, encoding: torch.Tensor, mask: torch.Tensor | None):
-        message = [self.attention(x, encoding, mask)]  # s
-        if self.mamba is not None:
-            message += self.mamba(x, mask)  # y, z
-        # [x | m] with m = [s | y | z]: the direct branch (ii) is x itself.
-        return x + self.ffn(torch.cat([x, *message], -1))
+    def forward(self, x0, x1, encoding0, encoding1, mask0=None, mask1=None):
+        """x <- x + MLP([x | m]) for both images, with m = [s | y | z] (`mamba`) or [s]."""
+        s0, s1 = self.attention(x0, encoding0, mask0), self.attention(x1, encoding1, mask1)
+        if self.mamba is None:
+            return x0 + self.ffn(torch.cat([x0, s0], -1)), x1 + self.ffn(torch.cat([x1, s1], -1))
+        weight, bias = self._first_linear_on_branch()
+        hidden = self.ffn[1:]
+        branch0, branch1 = self.mamba.pair(x0, x1, mask0, mask1)
+        return tuple(
+            x + hidden(F.linear(torch.cat([x, s, *branch], -1), weight, bias))
+            for x, s, branch in ((x0, s0, branch0), (x1, s1, branch1))
+        )
+
+    def _first_linear_on_branch(self) -> tuple[torch.Tensor, torch.Tensor]:
+        """The MLP's first linear with `out_y` and `out_z` folded in: it reads [x | s | Scan(f(x))
+        | f(x)] (3d wide) instead of [x | s | y | z] (4d), the same map with fewer operations."""
+        first, dim = self.ffn[0], self.attention.out_proj.out_features
+        on_xs, on_y, on_z = first.weight.split([2 * dim, dim, dim], 1)
+        out_y, out_z = self.mamba.out_y, self.mamba.out_z
+        weight = torch.cat([on_xs, on_y @ out_y.weight, on_z @ out_z.weight], 1)
+        return weight, torch.addmv(torch.addmv(first.bias, on_y, out_y.bias), on_z, out_z.bias)
 
 
 # ---------------------------------------------------------------------------------------------
@@ -280,8 +320,7 @@ class Layer(nn.Module):
         self.cross = CrossAttention(dim, num_heads)
 
     def forward(self, x0, x1, encoding0, encoding1, mask0=None, mask1=None):
-        x0 = self.mixer(x0, encoding0, mask0)  # shared weights for both images
-        x1 = self.mixer(x1, encoding1, mask1)
+        x0, x1 = self.mixer(x0, x1, encoding0, encoding1, mask0, mask1)  # shared weights
         return self.cross(x0, x1, mask0, mask1)
 
 
