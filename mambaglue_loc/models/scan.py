@@ -34,12 +34,19 @@ autograd version measured 1.3-3x slower than it at batch 4, L = 512).
 
 from __future__ import annotations
 
+import math
+
 import torch
 
 try:  # optional CUDA kernel, never required
     from mamba_ssm.ops.selective_scan_interface import selective_scan_fn
 except ImportError:  # pragma: no cover - depends on the environment
     selective_scan_fn = None
+
+
+# The decays exp(dt * A) are computed as 2^(dt * A log2 e): the same to about one ulp, and
+# PyTorch's CPU exp2 ran about 3x faster than its exp (1M floats, 2 threads: 0.24 against 0.69 ms).
+LOG2_E = math.log2(math.e)
 
 
 def linear_recurrence(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
@@ -78,9 +85,9 @@ def _chunked_scan(u, delta, A, B, C, chunk: int = 16) -> torch.Tensor:
     def padded(x):
         return torch.nn.functional.pad(x, (0, 0, 0, pad)) if pad else x
 
-    A_t = A.t().contiguous()  # (n, d): d innermost
+    A_t = A.t().contiguous() * LOG2_E  # (n, d): d innermost; exp(x) = 2^(x log2 e)
     dt = padded(delta)
-    a = (dt.unsqueeze(2) * A_t).exp_().view(b, nc, T, n * d)  # decays, (b, L/T, T, n*d)
+    a = (dt.unsqueeze(2) * A_t).exp2_().view(b, nc, T, n * d)  # decays, (b, L/T, T, n*d)
     h = (padded(B).unsqueeze(3) * (dt * padded(u)).unsqueeze(2)).view(b, nc, T, n * d)
     if nc > 1:
         # (1) zero-start end state of every chunk but the last, in a small buffer
@@ -88,7 +95,7 @@ def _chunked_scan(u, delta, A, B, C, chunk: int = 16) -> torch.Tensor:
         for t in range(1, T):
             torch.addcmul(h[:, :-1, t], end, a[:, :-1, t], out=end)
         # (2) carry across chunks: the decay over a whole chunk is exp(A * sum of its dt)
-        chunk_decay = (dt.view(b, nc, T, d)[:, :-1].sum(2).unsqueeze(2) * A_t).exp_()
+        chunk_decay = (dt.view(b, nc, T, d)[:, :-1].sum(2).unsqueeze(2) * A_t).exp2_()
         carry = linear_recurrence(chunk_decay.view(b, nc - 1, n * d), end)
         h[:, 1:, 0].addcmul_(a[:, 1:, 0], carry)
     # (3) every chunk from its true starting state, in place
@@ -129,7 +136,7 @@ def selective_scan(
         )
         if not needs_grad and u.shape[1] > 0:  # inference: the chunked scan
             return torch.addcmul(_chunked_scan(u, delta, A.float(), B, C), u, D.float())
-        decay = torch.exp(delta.unsqueeze(-1) * A.float())  # (b, L, d, n)
+        decay = torch.exp2(delta.unsqueeze(-1) * (A.float() * LOG2_E))  # (b, L, d, n)
         drive = (delta * u).unsqueeze(-1) * B.unsqueeze(2)  # (b, L, d, n)
         h = linear_recurrence(decay, drive)
         return (h @ C.unsqueeze(-1)).squeeze(-1) + u * D.float()
