@@ -97,6 +97,7 @@ def row(size, preset, mode, precision, median, **extra):
         "median": median,
         "q1": median * 0.9,
         "q3": median * 1.1,
+        "seconds": [median / 1000] * 3,
         "stop": 5,
         "matches": 0,
         "repeats": 3,
@@ -104,6 +105,14 @@ def row(size, preset, mode, precision, median, **extra):
         "identical_matched": None,
         **extra,
     }
+
+
+def test_ratio_pairs_the_runs_of_each_round():
+    """A drift of the machine between rounds hits both runs of a round: the per-round ratio
+    cancels it, the ratio of the medians would not (here 2.2 / 1.0)."""
+    mambaglue = {"seconds": [1.0, 3.0, 2.2]}
+    lightglue = {"seconds": [0.9, 1.0, 2.0]}
+    assert latency.paired_ratio(mambaglue, lightglue) == pytest.approx(1.0 / 0.9)
 
 
 def test_report_states_the_ratio_at_1024():

@@ -1,6 +1,6 @@
 """Latency per pair of MambaGlue vs the LightGlue preset, 256 to 4096 keypoints (issue 3).
 
-    python -m mambaglue_loc.benchmark.latency [--sizes 256 512 1024 2048 4096] [--repeats 5]
+    python -m mambaglue_loc.benchmark.latency [--sizes 256 512 1024 2048 4096] [--repeats 11]
         [--threads T] [--device cpu [cuda]] [--precision fp32 bf16] [--output docs/latency.md]
 
 One real pair (two nearby views of a synthetic plaza, OpenCV SIFT) is cut to exactly K
@@ -8,9 +8,10 @@ keypoints per image: the K strongest, which is what `SIFT(max_keypoints=K)` retu
 jittered copies when fewer are found. Both presets get the training conf's model size and run
 at full depth and with the exit test; configurations are interleaved (each repeat times all of
 them, alternating direction) after a warm-up, under `torch.inference_mode`, and the report
-gives medians and IQRs. The Mamba and self-attention branches are also timed alone, with the
-exponent p of t ~ K^p fitted on log-log. The report goes between per-device markers of the
-output markdown (reruns replace it), the plot next to it in images/. See docs/latency.md.
+gives medians and IQRs, and ratios as the median of the per-round ratios. The Mamba and
+self-attention branches are also timed alone, with the exponent p of t ~ K^p fitted on log-log.
+The report goes between per-device markers of the output markdown (reruns replace it), the plot
+next to it in images/. See docs/latency.md.
 """
 
 from __future__ import annotations
@@ -48,7 +49,7 @@ MODES = {
 }
 default_conf = {
     "sizes": [256, 512, 1024, 2048, 4096],
-    "repeats": 5,
+    "repeats": 11,
     "warmup": 1,
     "threads": None,  # None: torch's default (OMP_NUM_THREADS)
     "devices": ["cpu", "cuda"] if torch.cuda.is_available() else ["cpu"],
@@ -200,10 +201,17 @@ def agreement(matches: torch.Tensor, reference: torch.Tensor) -> dict[str, float
     }
 
 
-def summarize(seconds: list[float]) -> dict[str, float]:
-    """Median and quartiles in milliseconds."""
+def summarize(seconds: list[float]) -> dict:
+    """Median and quartiles in milliseconds, and the seconds of every round (for ratios)."""
     q1, median, q3 = np.percentile(1000 * np.asarray(seconds), [25, 50, 75])
-    return {"median": float(median), "q1": float(q1), "q3": float(q3)}
+    return {"median": float(median), "q1": float(q1), "q3": float(q3), "seconds": list(seconds)}
+
+
+def paired_ratio(row: dict, other: dict) -> float:
+    """Median over rounds of row's time / other's time in the same round. Why: the runs of a
+    round are interleaved, so a drift of the machine's speed between rounds cancels, where a
+    ratio of medians keeps it (5-repeat runs moved by 10-15% between idle runs)."""
+    return float(np.median(np.asarray(row["seconds"]) / np.asarray(other["seconds"])))
 
 
 def fit_exponent(sizes: list[int], milliseconds: list[float]) -> float | None:
@@ -361,7 +369,7 @@ def render_report(result: dict, command: str, info: dict[str, str]) -> str:
     )
     full = [index.get((1024, p, "full", "fp32")) for p in PRESETS]
     if all(full):
-        ratio = full[0]["median"] / full[1]["median"]
+        ratio = paired_ratio(*full)
         lines += [
             "",
             f"**MambaGlue / LightGlue at 1024 keypoints, full depth, fp32, {device}: "
@@ -371,7 +379,8 @@ def render_report(result: dict, command: str, info: dict[str, str]) -> str:
         lines += ["", "(1024 keypoints not in --sizes: no ratio at 1024.)"]
     lines += [
         "",
-        "Time per pair in ms, median [IQR]; layers run and matches: MambaGlue / LightGlue.",
+        "Time per pair in ms, median [IQR]; ratio: the median over rounds of MambaGlue's time "
+        "over LightGlue's in the same round; layers run and matches: MambaGlue / LightGlue.",
         "",
         "| keypoints | mode | MambaGlue ms | LightGlue ms | ratio | layers run | matches "
         "| repeats |",
@@ -381,14 +390,15 @@ def render_report(result: dict, command: str, info: dict[str, str]) -> str:
         for mode in MODES:
             m, g = (index[size, p, mode, "fp32"] for p in PRESETS)
             lines.append(
-                f"| {size} | {mode} | {_ms(m)} | {_ms(g)} | {m['median'] / g['median']:.2f} "
+                f"| {size} | {mode} | {_ms(m)} | {_ms(g)} | {paired_ratio(m, g):.2f} "
                 f"| {m['stop']} / {g['stop']} | {m['matches']} / {g['matches']} | {m['repeats']} |"
             )
     others = sorted({r["precision"] for r in rows} - {"fp32"})
     for precision in others:
         lines += [
             "",
-            f"{precision} autocast vs fp32, full depth: time, and the fraction of image0's "
+            f"{precision} autocast vs fp32, full depth: time, speed-up (per round, as the "
+            "ratio above), and the fraction of image0's "
             "`matches0` that are identical, over all keypoints and over those matched by either "
             "run (n/a: neither matched any).",
             "",
@@ -402,7 +412,7 @@ def render_report(result: dict, command: str, info: dict[str, str]) -> str:
                 low = index[size, preset, "full", precision]
                 lines.append(
                     f"| {size} | {preset} | {_ms(ref)} | {_ms(low)} "
-                    f"| {ref['median'] / low['median']:.2f}× | {_pct(low['identical'])} "
+                    f"| {paired_ratio(ref, low):.2f}× | {_pct(low['identical'])} "
                     f"| {_pct(low['identical_matched'])} |"
                 )
     branches = result["branches"]
