@@ -232,9 +232,8 @@ class MambaBranch(nn.Module):
         zero padding would be.
         """
         b, m, n = x0.shape[0], x0.shape[1], x1.shape[1]
-        if m == n and mask0 is None and mask1 is None:
-            outputs = self(torch.cat([x0, x1]), None)
-        else:
+        mask = None
+        if m != n or mask0 is not None or mask1 is not None:
             length = max(m, n)
 
             def padded(x, mask):
@@ -243,7 +242,8 @@ class MambaBranch(nn.Module):
                 return F.pad(x, (0, 0, 0, pad)), F.pad(valid, (0, pad))
 
             (x0, mask0), (x1, mask1) = padded(x0, mask0), padded(x1, mask1)
-            outputs = self(torch.cat([x0, x1]), torch.cat([mask0, mask1]))
+            mask = torch.cat([mask0, mask1])
+        outputs = self(torch.cat([x0, x1]), mask)
         return tuple(t[:b, :m] for t in outputs), tuple(t[b:, :n] for t in outputs)
 
 
