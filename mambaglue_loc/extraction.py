@@ -8,14 +8,14 @@ Keypoints are detected on the image resized to `resize_max` and stored in ORIGIN
 from __future__ import annotations
 
 import argparse
+import functools
 import logging
 from pathlib import Path
 
 import cv2
 import numpy as np
-from tqdm import tqdm
 
-from . import io
+from . import distributed, io
 from .extractors import EXTRACTORS
 from .presets import load_presets, merge, resolve
 
@@ -24,6 +24,8 @@ logger = logging.getLogger(__name__)
 confs = load_presets("extractors")
 
 default_preprocessing = {"grayscale": True, "resize_max": None, "resize_force": False}
+
+CHUNK_SIZE = 8  # images per chunk: a few seconds of SIFT
 
 IMAGE_EXTENSIONS = (".jpg", ".jpeg", ".png", ".ppm", ".pgm", ".bmp", ".tif", ".tiff", ".webp")
 
@@ -56,13 +58,13 @@ def _names_from(image_list: list[str] | str | Path) -> list[str]:
     return list(dict.fromkeys(names))
 
 
-def read_image(path: Path, grayscale: bool = True) -> np.ndarray:
-    """Read an image as uint8 (H x W if grayscale); a missing/unreadable one raises naming it."""
-    if not path.is_file():
-        raise FileNotFoundError(f"Image not found: {path}")
-    image = cv2.imread(str(path), cv2.IMREAD_GRAYSCALE if grayscale else cv2.IMREAD_COLOR)
+def decode_image(data: bytes, name: str | Path, grayscale: bool = True) -> np.ndarray:
+    """An image file's bytes as uint8, as `cv2.imread` reads it (EXIF orientation included):
+    the bytes travel to a Ray worker, the file need not be there."""
+    flag = cv2.IMREAD_GRAYSCALE if grayscale else cv2.IMREAD_COLOR
+    image = cv2.imdecode(np.frombuffer(data, np.uint8), flag) if data else None
     if image is None:
-        raise ValueError(f"Cannot read image {path} (corrupt or unsupported format)")
+        raise ValueError(f"Cannot read image {name} (corrupt or unsupported format)")
     return image
 
 
@@ -120,11 +122,16 @@ def extract_features(
     feature_path: str | Path | None = None,
     as_half: bool = True,
     overwrite: bool = False,
+    ray_address: str | None = None,
+    workers: int = 1,
+    threads_per_worker: int | None = None,
 ) -> Path:
     """Extract local features of the images below `image_dir` (or of `image_list`).
 
     Writes `feature_path`, by default `export_dir/<conf output>.h5`, one group per image,
     skipping images already in the file unless `overwrite`. Returns the features path.
+    `ray_address` spreads chunks of images over `workers` Ray actors (their bytes travel
+    through the object store; mambaglue_loc.distributed); the file is that of one process.
     """
     conf = resolve("extractors", conf)
     if "model" not in conf:
@@ -145,8 +152,9 @@ def extract_features(
         raise FileNotFoundError(
             f"{len(missing)} image(s) of the list are not in {image_dir}, e.g. {missing[0]!r}"
         )
+    build_extractor(conf)  # a bad conf fails here, not in a Ray actor
 
-    with io.H5Writer(feature_path) as writer:
+    with distributed.connect(ray_address) as cluster, io.H5Writer(feature_path) as writer:
         todo = names if overwrite else [n for n in names if n not in writer]
         if not todo:
             logger.info("All %d images already in %s.", len(names), feature_path)
@@ -157,12 +165,38 @@ def extract_features(
             len(todo),
             feature_path,
         )
-        extractor = build_extractor(conf)
-        for name in tqdm(todo, desc="extract", unit="img"):
-            image = read_image(image_dir / name, grayscale=True)
-            features = extract_image(extractor, image, preprocessing)
-            io.write_features(writer, name, features, as_half=as_half)
+        chunks = [todo[i : i + CHUNK_SIZE] for i in range(0, len(todo), CHUNK_SIZE)]
+        results = cluster.map(
+            functools.partial(_ChunkExtractor, conf, preprocessing, image_dir),
+            [distributed.Task(chunk, tuple(chunk), len(chunk)) for chunk in chunks],
+            lambda name: (image_dir / name).read_bytes(),
+            workers=workers,
+            threads_per_worker=threads_per_worker,
+            desc="extract",
+            unit="img",
+        )
+        for chunk, chunk_features in zip(chunks, results, strict=True):
+            for name, features in zip(chunk, chunk_features, strict=True):
+                io.write_features(writer, name, features, as_half=as_half)
     return feature_path
+
+
+class _ChunkExtractor:
+    """The extractor built once (per process or Ray actor), applied to chunks of image names
+    whose files' bytes come as `{name: bytes}` (`image_dir` only names them in errors)."""
+
+    def __init__(self, conf: dict, preprocessing: dict, image_dir: Path):
+        self.extractor = build_extractor(conf)
+        self.preprocessing = preprocessing
+        self.image_dir = image_dir
+
+    def __call__(self, names: list[str], images: dict[str, bytes]) -> list[dict]:
+        return [
+            extract_image(
+                self.extractor, decode_image(images[n], self.image_dir / n), self.preprocessing
+            )
+            for n in names
+        ]
 
 
 def main(argv: list[str] | None = None) -> Path:

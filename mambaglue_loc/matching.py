@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import argparse
 import collections
+import functools
 import hashlib
 import logging
 import queue
@@ -17,9 +18,8 @@ from collections.abc import Iterator, Sequence
 from pathlib import Path
 
 import numpy as np
-from tqdm import tqdm
 
-from . import io
+from . import distributed, io
 from .matchers import get_matcher
 from .presets import load_presets, resolve
 
@@ -29,6 +29,7 @@ confs = load_presets("matchers")
 
 PREFETCH = 4  # pairs loaded ahead of the matcher
 CACHE_SIZE = 32  # images kept in memory: pairs of a retrieval list share their query
+CHUNK_SIZE = 16  # pairs per chunk: seconds of MambaGlue, a lost chunk costs little
 
 
 def dedupe_pairs(pairs: Sequence[tuple[str, str]]) -> list[tuple[str, str]]:
@@ -132,6 +133,9 @@ def match_features(
     matches: str | Path | None = None,
     features_ref: str | Path | None = None,
     overwrite: bool = False,
+    ray_address: str | None = None,
+    workers: int = 1,
+    threads_per_worker: int | None = None,
 ) -> Path:
     """Match the features of each pair (image 0 from `features`, image 1 from `features_ref`
     or the same file) and write `matches`, by default
@@ -139,9 +143,10 @@ def match_features(
 
     A pair and its reverse are matched once; pairs already in the file are skipped unless
     `overwrite`. Every image is checked to be in its features file before anything is matched.
+    `ray_address` (None: this process; "local", "auto", "host:6379", "ray://host:10001")
+    spreads the chunks of pairs over `workers` Ray actors (mambaglue_loc.distributed); the
+    file is the same as from one process.
     """
-    import torch
-
     conf = resolve("matchers", conf)
     if "model" not in conf or "name" not in conf["model"]:
         raise ValueError(f"Matcher conf needs a 'model' with a 'name': {conf}")
@@ -156,12 +161,12 @@ def match_features(
     pair_list = io.parse_pairs(pairs) if isinstance(pairs, (str, Path)) else list(pairs)
     pair_list = dedupe_pairs([(str(a), str(b)) for a, b in pair_list])
 
-    model_conf = dict(conf["model"])
-    matcher_cls = get_matcher(model_conf.pop("name"))
+    get_matcher(conf["model"]["name"])  # an unknown matcher fails here, not in an actor
     source0 = _FeatureSource(features)
     source1 = source0 if features_ref == features else _FeatureSource(features_ref)
+    sources = (source0, source1)
     try:
-        for index, source in ((0, source0), (1, source1)):
+        for index, source in enumerate(sources):
             missing = sorted({pair[index] for pair in pair_list} - source.names)
             if missing:
                 raise KeyError(
@@ -169,31 +174,82 @@ def match_features(
                     f"{source.path}: {', '.join(missing[:5])}"
                     + (" ..." if len(missing) > 5 else "")
                 )
-        with io.H5Writer(matches) as writer:
+        with distributed.connect(ray_address) as cluster, io.H5Writer(matches) as writer:
             todo = _pairs_to_do(writer, pair_list, overwrite)
             if not todo:
                 logger.info("All %d pairs already in %s.", len(pair_list), matches)
                 return matches
-            device = "cuda" if torch.cuda.is_available() else "cpu"
-            matcher = matcher_cls(model_conf)
-            if hasattr(matcher, "to"):
-                matcher = matcher.to(device).eval()
-            dim = getattr(matcher, "descriptor_dim", None)
             logger.info("Matching %d pairs into %s.", len(todo), matches)
+            side1 = 0 if source1 is source0 else 1
+            num_keypoints: dict[tuple[int, str], int] = {}
 
-            def load(pair: tuple[str, str]) -> tuple[dict, dict]:
-                return source0.get(pair[0]), source1.get(pair[1])
+            def load(key: tuple[int, str]) -> dict:
+                feats = sources[key[0]].get(key[1])
+                num_keypoints[key] = len(feats["keypoints"])
+                return feats
 
-            for (name0, name1), (feats0, feats1) in tqdm(
-                _prefetch(load, todo), total=len(todo), desc="match", unit="pair"
-            ):
-                matches0, scores0 = _match_pair(matcher, feats0, feats1, name0, name1, dim, device)
-                io.write_matches(writer, name0, name1, matches0, scores0, len(feats1["keypoints"]))
+            chunks = [todo[i : i + CHUNK_SIZE] for i in range(0, len(todo), CHUNK_SIZE)]
+            tasks = [
+                distributed.Task(
+                    chunk,
+                    tuple(dict.fromkeys(k for a, b in chunk for k in ((0, a), (side1, b)))),
+                    len(chunk),
+                )
+                for chunk in chunks
+            ]
+            results = cluster.map(
+                functools.partial(_ChunkMatcher, conf["model"], side1),
+                tasks,
+                load,
+                workers=workers,
+                threads_per_worker=threads_per_worker,
+                prefetch=_prefetch,
+                desc="match",
+                unit="pair",
+            )
+            for chunk, chunk_results in zip(chunks, results, strict=True):
+                for (name0, name1), (matches0, scores0) in zip(chunk, chunk_results, strict=True):
+                    n1 = num_keypoints[(side1, name1)]
+                    io.write_matches(writer, name0, name1, matches0, scores0, n1)
     finally:
         source0.close()
         if source1 is not source0:
             source1.close()
     return matches
+
+
+def _device() -> str:
+    import torch
+
+    return "cuda" if torch.cuda.is_available() else "cpu"
+
+
+class _ChunkMatcher:
+    """The matcher built once (per process or Ray actor), applied to chunks of pairs whose
+    features come as `{(side, name): arrays}` (side 1 is 0 when both come from one file)."""
+
+    def __init__(self, model_conf: dict, side1: int):
+        model_conf = dict(model_conf)
+        matcher = get_matcher(model_conf.pop("name"))(model_conf)
+        self.matcher = matcher.to(_device()).eval() if hasattr(matcher, "to") else matcher
+        self.side1 = side1
+
+    def __call__(self, chunk: list[tuple[str, str]], shared: dict) -> list:
+        features0 = {a: shared[(0, a)] for a, _ in chunk}
+        features1 = {b: shared[(self.side1, b)] for _, b in chunk}
+        return _match_chunk(self.matcher, chunk, (features0, features1))
+
+
+def _match_chunk(
+    matcher, chunk: list[tuple[str, str]], features: tuple[dict, dict]
+) -> list[tuple[np.ndarray, np.ndarray]]:
+    """(matches0, scores0) of each pair of `chunk`, given the feature arrays of its images per
+    side (image name -> arrays; one dict twice when both sides come from one file). The one
+    place that calls the matcher: the same in this process and in a Ray actor."""
+    dim = getattr(matcher, "descriptor_dim", None)
+    device = _device()
+    features0, features1 = features
+    return [_match_pair(matcher, features0[a], features1[b], a, b, dim, device) for a, b in chunk]
 
 
 def _pairs_to_do(
