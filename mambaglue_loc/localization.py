@@ -15,6 +15,7 @@ A query without any retrieved image is left out of the results.
 from __future__ import annotations
 
 import argparse
+import functools
 import json
 import logging
 from collections import defaultdict
@@ -24,8 +25,8 @@ from typing import Any
 
 import numpy as np
 import pycolmap
-from tqdm import tqdm
 
+from . import distributed
 from .io import (
     atomic_output,
     open_h5,
@@ -145,8 +146,11 @@ class QueryLocalizer:
         point_ids = [i for ids in kp_to_points.values() for i in ids]
         return np.array(kp_idxs, dtype=np.int64), np.array(point_ids, dtype=np.int64)
 
-    def localize(self, qname: str, camera: pycolmap.Camera, db_ids: list[int]) -> dict[str, Any]:
-        """Pose of one query from one set of db images; `success` False when it fails."""
+    def prepare(
+        self, qname: str, db_ids: list[int]
+    ) -> tuple[dict[str, Any], np.ndarray, np.ndarray]:
+        """The log of one try against a set of db images, without its pose yet, and the 2D
+        and 3D points of its correspondences (the input of `estimate_pose`)."""
         keypoints = read_keypoints(self.features, qname).astype(np.float64) + COLMAP_SHIFT
         kp_idxs, point_ids = self.correspondences(qname, db_ids)
         if len(kp_idxs) and kp_idxs.max() >= len(keypoints):
@@ -163,21 +167,43 @@ class QueryLocalizer:
             "inliers": [],
             "success": False,
         }
-        ret = None
-        if len(kp_idxs) >= 4:
-            points3D = np.array([self.reconstruction.points3D[i].xyz for i in point_ids])
-            estimation = pycolmap.AbsolutePoseEstimationOptions()
-            estimation.ransac.max_error = self.conf["ransac_thresh"]
-            estimation.ransac.random_seed = self.conf["random_seed"]
-            ret = pycolmap.estimate_and_refine_absolute_pose(
-                keypoints[kp_idxs], points3D, camera, estimation_options=estimation
-            )
-        if ret is not None:
-            log["num_inliers"] = int(ret["num_inliers"])
-            log["inliers"] = np.asarray(ret["inlier_mask"]).astype(bool).tolist()
-            log["success"] = log["num_inliers"] >= self.conf["min_num_inliers"]
-            log["cam_from_world"] = ret["cam_from_world"]
-        return log
+        points3D = np.array([self.reconstruction.points3D[i].xyz for i in point_ids])
+        return log, keypoints[kp_idxs], points3D.reshape(-1, 3)
+
+
+def estimate_pose(
+    points2D: np.ndarray, points3D: np.ndarray, camera: pycolmap.Camera, conf: dict[str, Any]
+) -> dict[str, Any] | None:
+    """pycolmap's LO-RANSAC + refinement of one try, None with fewer than 4 correspondences."""
+    if len(points2D) < 4:
+        return None
+    estimation = pycolmap.AbsolutePoseEstimationOptions()
+    estimation.ransac.max_error = conf["ransac_thresh"]
+    estimation.ransac.random_seed = conf["random_seed"]
+    return pycolmap.estimate_and_refine_absolute_pose(
+        points2D, points3D, camera, estimation_options=estimation
+    )
+
+
+def _add_pose(log: dict[str, Any], ret: dict[str, Any] | None, conf: dict[str, Any]) -> dict:
+    """A try's log completed with the outcome of `estimate_pose`; `success` False if it failed."""
+    if ret is not None:
+        log["num_inliers"] = int(ret["num_inliers"])
+        log["inliers"] = np.asarray(ret["inlier_mask"]).astype(bool).tolist()
+        log["success"] = log["num_inliers"] >= conf["min_num_inliers"]
+        log["cam_from_world"] = ret["cam_from_world"]
+    return log
+
+
+class _PoseEstimator:
+    """`estimate_pose` of each try of one query (in this process or a Ray actor)."""
+
+    def __init__(self, conf: dict[str, Any]):
+        self.conf = conf
+
+    def __call__(self, camera: pycolmap.Camera, shared: dict) -> list[dict[str, Any] | None]:
+        (tries,) = shared.values()
+        return [estimate_pose(p2D, p3D, camera, self.conf) for p2D, p3D in tries]
 
 
 def pose_values(cam_from_world: pycolmap.Rigid3d) -> list[float]:
@@ -206,12 +232,17 @@ def main(
     conf: str | dict[str, Any] | None = None,
     basenames: bool = True,
     overwrite: bool = False,
+    ray_address: str | None = None,
+    workers: int = 1,
+    threads_per_worker: int | None = None,
 ) -> Path:
     """Localize every query of the query list(s); writes `results` and `<results>_logs.json`.
 
     `features` holds the keypoints of the queries; `matches` the query-db matches of the pairs
     in `retrieval`. Result names are the basenames of the query names (Aachen's submission
     format) unless `basenames=False`. Skipped when `results` exists, unless `overwrite`.
+    `ray_address` spreads the queries' PnP over `workers` Ray actors; the correspondences are
+    gathered on the driver, which writes the same files as one process.
     """
     results = Path(results)
     log_path = results.with_name(results.name + "_logs.json")
@@ -237,40 +268,63 @@ def main(
     if len(set(out_names)) != len(out_names):
         raise ValueError("Query basenames are not unique; pass basenames=False.")
 
+    jobs, tasks, lines, logs = [], [], [], {}
+    for (qname, camera), out_name in zip(query_list, out_names, strict=True):
+        db_names = retrieved.get(qname, [])
+        unknown = [n for n in db_names if n not in db_name_to_id]
+        if unknown:
+            logger.warning("Retrieved images of %s not in the model: %s", qname, unknown[:3])
+        db_ids = [db_name_to_id[n] for n in db_names if n in db_name_to_id]
+        if not db_ids:
+            logger.warning("Query %s has no retrieved db image: left out.", qname)
+            logs[qname] = {"success": False, "num_inliers": 0, "db": []}
+            continue
+        jobs.append((qname, out_name, db_names, db_ids))
+        tasks.append(distributed.Task(camera, ((qname, tuple(db_ids)),)))
+
+    clustering = conf["covisibility_clustering"]
     localizer = QueryLocalizer(reconstruction, Path(features), Path(matches), conf)
-    lines, logs = [], {}
+    tries_of: dict[str, list[dict[str, Any]]] = {}  # the logs of each query's tries, poseless
+
+    def load(key: tuple[str, tuple[int, ...]]) -> list[tuple[np.ndarray, np.ndarray]]:
+        """Read on the driver: a query's correspondences, per try (per covisibility cluster)."""
+        qname, db_ids = key
+        groups = covisibility_clusters(db_ids, reconstruction) if clustering else [list(db_ids)]
+        prepared = [localizer.prepare(qname, group) for group in groups]
+        tries_of[qname] = [log for log, _, _ in prepared]
+        return [(points2D, points3D) for _, points2D, points3D in prepared]
+
     try:
-        for (qname, camera), out_name in tqdm(
-            list(zip(query_list, out_names, strict=True)), desc="localize", smoothing=0.1
-        ):
-            db_names = retrieved.get(qname, [])
-            unknown = [n for n in db_names if n not in db_name_to_id]
-            if unknown:
-                logger.warning("Retrieved images of %s not in the model: %s", qname, unknown[:3])
-            db_ids = [db_name_to_id[n] for n in db_names if n in db_name_to_id]
-            if not db_ids:
-                logger.warning("Query %s has no retrieved db image: left out.", qname)
-                logs[qname] = {"success": False, "num_inliers": 0, "db": []}
-                continue
-            if conf["covisibility_clustering"]:
-                clusters = covisibility_clusters(db_ids, reconstruction)
-                tries = [localizer.localize(qname, camera, c) for c in clusters]
+        with distributed.connect(ray_address) as cluster:
+            estimates = cluster.map(
+                functools.partial(_PoseEstimator, conf),
+                tasks,
+                load,
+                workers=workers,
+                threads_per_worker=threads_per_worker,
+                desc="localize",
+                unit="query",
+            )
+            for (qname, out_name, db_names, db_ids), rets in zip(jobs, estimates, strict=True):
+                tries = [
+                    _add_pose(t, r, conf) for t, r in zip(tries_of.pop(qname), rets, strict=True)
+                ]
                 log = max(tries, key=lambda t: t["num_inliers"])
-                log["num_clusters"] = len(clusters)
-            else:
-                log = localizer.localize(qname, camera, db_ids)
-            if log["success"]:
-                pose = log.pop("cam_from_world")
-            else:
-                log.pop("cam_from_world", None)
-                pose = reconstruction.images[db_ids[0]].cam_from_world()
-                logger.info("Query %s not localized: pose of %s used.", qname, db_names[0])
-            log["pose"] = pose_values(pose)
-            logs[qname] = log
-            lines.append(" ".join([out_name, *map(str, log["pose"])]) + "\n")
+                if clustering:
+                    log["num_clusters"] = len(tries)
+                if log["success"]:
+                    pose = log.pop("cam_from_world")
+                else:
+                    log.pop("cam_from_world", None)
+                    pose = reconstruction.images[db_ids[0]].cam_from_world()
+                    logger.info("Query %s not localized: pose of %s used.", qname, db_names[0])
+                log["pose"] = pose_values(pose)
+                logs[qname] = log
+                lines.append(" ".join([out_name, *map(str, log["pose"])]) + "\n")
     finally:
         localizer.close()
 
+    logs = {name: logs[name] for name, _ in query_list if name in logs}  # in query order
     num_ok = sum(log["success"] for log in logs.values())
     logger.info("Localized %d / %d queries.", num_ok, len(query_list))
     with atomic_output(log_path) as tmp:

@@ -20,7 +20,14 @@ from typing import Any
 
 import pycolmap
 
-from mambaglue_loc import evaluation, localization, pairs, triangulation, visualization
+from mambaglue_loc import (
+    distributed,
+    evaluation,
+    localization,
+    pairs,
+    triangulation,
+    visualization,
+)
 from mambaglue_loc.extraction import confs as extractor_confs
 from mambaglue_loc.extraction import extract_features
 from mambaglue_loc.io import parse_pairs, parse_queries_with_intrinsics
@@ -70,11 +77,18 @@ def run(
     num_loc: int | None = None,
     visualize: bool = False,
     ply: bool = False,
+    ray: str | None = None,
+    workers: int | None = None,
     conf: dict[str, Any] | None = None,
 ) -> dict[str, Any]:
-    """Run the whole flow; returns the paths it wrote, the timings and (synthetic) the recall."""
+    """Run the whole flow; returns the paths it wrote, the timings and (synthetic) the recall.
+
+    With `ray` (an address or "local", docs/scaling.md) extraction, matching and localization
+    run on `workers` Ray actors over one connection; triangulation stays here, in pycolmap.
+    """
     conf = merge(load_preset("pipelines", "aachen"), conf)
     overrides = {"extractor": extractor, "num_covis": num_covis, "num_loc": num_loc}
+    overrides.update({"ray": ray, "workers": workers})
     conf.update({k: v for k, v in overrides.items() if v is not None})
     if matcher not in matcher_confs:
         raise ValueError(f"Unknown matcher {matcher!r}; presets: {sorted(matcher_confs)}")
@@ -84,6 +98,26 @@ def run(
     outputs.mkdir(parents=True, exist_ok=True)
     timings: dict[str, float] = {}
     start = time.perf_counter()
+    with distributed.connect(conf["ray"]):
+        out = _run_steps(matcher, dataset, outputs, conf, timings, visualize, ply)
+    total = time.perf_counter() - start
+    logger.info(
+        "Timings: %s; total %.1f s", ", ".join(f"{k} {v:.1f} s" for k, v in timings.items()), total
+    )
+    out["timings"]["total"] = total
+    return out
+
+
+def _run_steps(
+    matcher: str,
+    dataset: Path | None,
+    outputs: Path,
+    conf: dict[str, Any],
+    timings: dict[str, float],
+    visualize: bool,
+    ply: bool,
+) -> dict[str, Any]:
+    spread = {"ray_address": conf["ray"], "workers": conf["workers"]}  # Ray, or None
 
     if dataset is None:
         from mambaglue_loc.synthetic import generate_scene
@@ -109,7 +143,11 @@ def run(
     with timed("features", timings):
         db_names = sorted(im.name for im in pycolmap.Reconstruction(reference).images.values())
         extract_features(
-            conf["extractor"], images, image_list=db_names + query_names, feature_path=features_path
+            conf["extractor"],
+            images,
+            image_list=db_names + query_names,
+            feature_path=features_path,
+            **spread,
         )
     with timed("database pairs", timings):
         if not sfm_pairs.exists():
@@ -118,7 +156,7 @@ def run(
             )
     with timed("database matching", timings):
         sfm_matches = match_features(
-            matcher, sfm_pairs, features_path, matches=outputs / f"matches-db_{tag}.h5"
+            matcher, sfm_pairs, features_path, matches=outputs / f"matches-db_{tag}.h5", **spread
         )
     with timed("triangulation", timings):
         triangulation.main(
@@ -142,7 +180,7 @@ def run(
             )
     with timed("query matching", timings):
         loc_matches = match_features(
-            matcher, loc_pairs, features_path, matches=outputs / f"matches-query_{tag}.h5"
+            matcher, loc_pairs, features_path, matches=outputs / f"matches-query_{tag}.h5", **spread
         )
     with timed("localization", timings):
         localization.main(
@@ -154,6 +192,7 @@ def run(
             results,
             conf=conf["localization"],
             overwrite=True,  # cheap, and keeps the results in step with the matches
+            **spread,
         )
     out: dict[str, Any] = {"results": results, "sfm": sfm_dir, "timings": timings}
     ground_truth = dataset / GROUND_TRUTH
@@ -170,11 +209,6 @@ def run(
             )  # fmt: skip
     if ply:
         out["ply"] = visualization.export_ply(sfm_dir, sfm_dir / "points3D.ply")
-    total = time.perf_counter() - start
-    logger.info(
-        "Timings: %s; total %.1f s", ", ".join(f"{k} {v:.1f} s" for k, v in timings.items()), total
-    )
-    out["timings"]["total"] = total
     return out
 
 
@@ -227,6 +261,10 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
     parser.add_argument("--num_loc", type=int, default=defaults["num_loc"])
     parser.add_argument("--visualize", action="store_true", help="PNGs of matches and inliers")
     parser.add_argument("--ply", action="store_true", help="PLY of the triangulated points")
+    parser.add_argument(
+        "--ray", default=defaults["ray"], help='Ray cluster: "local", "auto", host:6379, ray://...'
+    )
+    parser.add_argument("--workers", type=int, default=defaults["workers"], help="Ray actors")
     args = parser.parse_args(argv)
     return run(
         args.matcher,
@@ -237,6 +275,8 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
         num_loc=args.num_loc,
         visualize=args.visualize,
         ply=args.ply,
+        ray=args.ray,
+        workers=args.workers,
     )
 
 

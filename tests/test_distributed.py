@@ -15,9 +15,10 @@ from pathlib import Path
 import h5py
 import numpy as np
 import pytest
+import toy_scene
 from feature_images import write_scene_images
 
-from mambaglue_loc import distributed, extraction, matching
+from mambaglue_loc import distributed, extraction, localization, matching
 from mambaglue_loc.extraction import extract_features
 from mambaglue_loc.matching import match_features
 
@@ -172,6 +173,18 @@ def test_driver_killed_mid_run_then_rerun_gives_the_same_file(cluster, scene, tm
     resumed = [r.getMessage() for r in caplog.records if "Resuming" in r.getMessage()]
     assert resumed and not resumed[0].startswith(f"Resuming {len(pairs)} ")
     assert_same_files(out, reference)
+
+
+def test_localization_through_the_cluster_is_the_one_process_file(cluster, tmp_path):
+    toy = toy_scene.write_triangulated(tmp_path)
+    inputs = (toy["sfm"], toy["queries"], toy["query_pairs"], toy["features"], toy["matches"])
+    here = localization.main(*inputs, tmp_path / "here.txt", conf="covis")
+    there = localization.main(
+        *inputs, tmp_path / "there.txt", conf="covis", ray_address=cluster, **WORKERS
+    )
+    assert there.read_text() == here.read_text() and len(here.read_text().splitlines()) == 3
+    logs = [Path(f"{path}_logs.json").read_text() for path in (here, there)]
+    assert logs[0] == logs[1]
 
 
 @pytest.mark.parametrize("scheme", ["", "ray://"])

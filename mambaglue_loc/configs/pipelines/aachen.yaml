@@ -16,4 +16,6 @@ localization:
   random_seed: 0
 synthetic:                 # the scene generated when no --dataset is given
   seed: 0
+ray: null                  # Ray cluster for features, matching, localization: local, auto, host:6379
+workers: 1                 # Ray actors (each a GPU if the cluster has them, else its share of CPUs)
 visualize: 3               # with --visualize: PNGs of this many day and night queries
