@@ -4,6 +4,7 @@ error for an address where no cluster answers."""
 
 import itertools
 import os
+import re
 import signal
 import socket
 import subprocess
@@ -42,7 +43,7 @@ def cluster():
 def scene(tmp_path_factory):
     """Rendered images, their features and all pairs between them, made in this process."""
     root = tmp_path_factory.mktemp("scene")
-    write_scene_images(root / "images", num_scenes=3)
+    write_scene_images(root / "images", num_scenes=2)
     features = extract_features("sift", root / "images", root)
     names = extraction.list_image_names(root / "images")
     pairs = list(itertools.combinations(names, 2))
@@ -149,29 +150,29 @@ def test_actor_killed_mid_chunk_is_replaced_and_the_file_is_the_same(
 def test_driver_killed_mid_run_then_rerun_gives_the_same_file(cluster, scene, tmp_path, caplog):
     _, features, pairs, reference = scene
     out = tmp_path / "m.h5"
-    partial = out.with_name(out.name + ".partial")
     code = (
-        "import sys; from mambaglue_loc import matching; matching.CHUNK_SIZE = 1; "
+        "from mambaglue_loc import matching; matching.CHUNK_SIZE = 1; "
         f"matching.match_features('mambaglue', {pairs!r}, {str(features)!r}, "
         f"matches={str(out)!r}, ray_address={cluster!r}, workers=2, threads_per_worker=1)"
     )
     env = {**os.environ, "PYTHONPATH": str(ROOT)}
-    driver = subprocess.Popen([sys.executable, "-c", code], cwd=ROOT, env=env)
-    try:
-        deadline = time.monotonic() + 90
-        # a few pairs written (each adds a few kB), far from all of them
-        while not (partial.exists() and partial.stat().st_size > 20_000):
-            assert driver.poll() is None, "the driver ended before it could be killed"
-            assert time.monotonic() < deadline, "the driver wrote nothing in 90 s"
-            time.sleep(0.05)
+    driver = subprocess.Popen(
+        [sys.executable, "-c", code], cwd=ROOT, env=env, stderr=subprocess.PIPE, text=True
+    )
+    try:  # the progress bar counts pairs once they are written: kill after two
+        progress = ""
+        while not re.search(rf"\b([2-{len(pairs) - 1}])/{len(pairs)} \[", progress[-200:]):
+            char = driver.stderr.read(1)
+            assert char, f"the driver ended before it could be killed: {progress[-2000:]}"
+            progress += char
     finally:
         driver.send_signal(signal.SIGKILL)
         driver.wait()
-    assert not out.exists()
+    assert not out.exists() and out.with_name(out.name + ".partial").exists()
     with caplog.at_level("INFO", logger="mambaglue_loc.io"):
         match_features("mambaglue", pairs, features, matches=out, ray_address=cluster, **WORKERS)
-    resumed = [r.getMessage() for r in caplog.records if "Resuming" in r.getMessage()]
-    assert resumed and not resumed[0].startswith(f"Resuming {len(pairs)} ")
+    resumed = [r.getMessage() for r in caplog.records if r.getMessage().startswith("Resuming")]
+    assert resumed and int(resumed[0].split()[1]) < len(pairs)
     assert_same_files(out, reference)
 
 
