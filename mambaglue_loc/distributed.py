@@ -63,8 +63,8 @@ def _check_reachable(address: str) -> None:
     """Fail in seconds, naming `address`, where ray.init would retry for a minute."""
     if address == "auto":
         return  # ray.init finds the local cluster itself and says so when there is none
-    host_port = address.removeprefix("ray://")
-    host, _, port = host_port.rpartition(":")
+    host, _, port = address.removeprefix("ray://").rpartition(":")
+    host = host.strip("[]")  # an IPv6 address
     if not host or not port.isdigit():
         raise ValueError(
             f"Ray address {address!r} is not 'local', 'auto', 'host:port' or 'ray://host:port'"
@@ -124,11 +124,14 @@ class Cluster:
 
 
 @contextlib.contextmanager
-def connect(address: str | None, *, num_cpus: int | None = None) -> Iterator[Cluster]:
+def connect(
+    address: str | None, *, workers: int = 1, threads_per_worker: int | None = None
+) -> Iterator[Cluster]:
     """Connect to the Ray cluster at `address` for the block: `None` = no Ray, `"local"` = a
-    cluster started here (with `num_cpus` logical CPUs, default all) and shut down after,
-    `"auto"`, `"host:6379"` or `"ray://host:10001"` = a running cluster. A connection this
-    process already holds (the pipeline's) is used as it is and left open."""
+    cluster started here and shut down after (this machine's CPUs, or `workers` x
+    `threads_per_worker` if more), `"auto"`, `"host:6379"` or `"ray://host:10001"` = a
+    running cluster. A connection this process already holds (the pipeline's) is used as it
+    is and left open."""
     if address is None:
         yield Cluster(None)
         return
@@ -141,7 +144,7 @@ def connect(address: str | None, *, num_cpus: int | None = None) -> Iterator[Clu
     try:
         if address == LOCAL:
             ray.init(
-                num_cpus=num_cpus,
+                num_cpus=max(os.cpu_count() or 1, workers * (threads_per_worker or 1)),
                 include_dashboard=False,
                 runtime_env=_runtime_env(),
                 logging_level=logging.WARNING,
@@ -173,7 +176,7 @@ def _run_here(factory, tasks, load, prefetch) -> Iterator[Any]:
         yield work(task.payload, shared)
 
 
-def limit_threads(threads: int) -> None:
+def _limit_threads(threads: int) -> None:
     """Make torch and OpenCV use `threads` threads in this process (an actor's share)."""
     import cv2
     import torch
@@ -187,7 +190,7 @@ class _Worker:
     """The Ray actor: builds the step's worker once, then runs tasks on it."""
 
     def __init__(self, factory: Callable, threads: int):
-        limit_threads(threads)
+        _limit_threads(threads)
         self.threads = threads
         self.work = factory()
 

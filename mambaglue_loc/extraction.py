@@ -154,7 +154,12 @@ def extract_features(
         )
     build_extractor(conf)  # a bad conf fails here, not in a Ray actor
 
-    with distributed.connect(ray_address) as cluster, io.H5Writer(feature_path) as writer:
+    with (
+        distributed.connect(
+            ray_address, workers=workers, threads_per_worker=threads_per_worker
+        ) as cluster,
+        io.H5Writer(feature_path) as writer,
+    ):
         todo = names if overwrite else [n for n in names if n not in writer]
         if not todo:
             logger.info("All %d images already in %s.", len(names), feature_path)

@@ -295,7 +295,9 @@ def main(
         return [(points2D, points3D) for _, points2D, points3D in prepared]
 
     try:
-        with distributed.connect(ray_address) as cluster:
+        with distributed.connect(
+            ray_address, workers=workers, threads_per_worker=threads_per_worker
+        ) as cluster:
             estimates = cluster.map(
                 functools.partial(_PoseEstimator, conf),
                 tasks,

@@ -119,7 +119,8 @@ def _to_data(feats0: dict, feats1: dict, device) -> dict:
     data = {}
     for suffix, feats in (("0", feats0), ("1", feats1)):
         for key, value in feats.items():
-            if isinstance(value, np.ndarray):
+            if isinstance(value, np.ndarray):  # read-only from Ray's object store: copied
+                value = value if value.flags.writeable else value.copy()
                 data[key + suffix] = torch.from_numpy(value).to(device)
     return data
 
@@ -174,7 +175,12 @@ def match_features(
                     f"{source.path}: {', '.join(missing[:5])}"
                     + (" ..." if len(missing) > 5 else "")
                 )
-        with distributed.connect(ray_address) as cluster, io.H5Writer(matches) as writer:
+        with (
+            distributed.connect(
+                ray_address, workers=workers, threads_per_worker=threads_per_worker
+            ) as cluster,
+            io.H5Writer(matches) as writer,
+        ):
             todo = _pairs_to_do(writer, pair_list, overwrite)
             if not todo:
                 logger.info("All %d pairs already in %s.", len(pair_list), matches)

@@ -98,7 +98,7 @@ def run(
     outputs.mkdir(parents=True, exist_ok=True)
     timings: dict[str, float] = {}
     start = time.perf_counter()
-    with distributed.connect(conf["ray"]):
+    with distributed.connect(conf["ray"], workers=conf["workers"]):
         out = _run_steps(matcher, dataset, outputs, conf, timings, visualize, ply)
     total = time.perf_counter() - start
     logger.info(
