@@ -27,7 +27,7 @@ logger = logging.getLogger(__name__)
 
 confs = load_presets("matchers")
 
-PREFETCH = 4  # pairs loaded ahead of the matcher
+PREFETCH = 4  # chunks of pairs loaded ahead of the matcher
 CACHE_SIZE = 32  # images kept in memory: pairs of a retrieval list share their query
 CHUNK_SIZE = 16  # pairs per chunk: seconds of MambaGlue, a lost chunk costs little
 
@@ -249,9 +249,9 @@ class _ChunkMatcher:
 def _match_chunk(
     matcher, chunk: list[tuple[str, str]], features: tuple[dict, dict]
 ) -> list[tuple[np.ndarray, np.ndarray]]:
-    """(matches0, scores0) of each pair of `chunk`, given the feature arrays of its images per
-    side (image name -> arrays; one dict twice when both sides come from one file). The one
-    place that calls the matcher: the same in this process and in a Ray actor."""
+    """(matches0, scores0) of each pair of `chunk`, given the feature arrays of its images as
+    two dicts, image name -> arrays, of the images 0 and the images 1. The one place that
+    calls the matcher: the same in this process and in a Ray actor."""
     dim = getattr(matcher, "descriptor_dim", None)
     device = _device()
     features0, features1 = features
