@@ -33,20 +33,26 @@ def read_poses(path: Path) -> dict[str, tuple[np.ndarray, np.ndarray]]:
     for lineno, line in enumerate(path.read_text().splitlines(), 1):
         if not line.strip() or line.startswith("#"):
             continue
-        parts = line.split()
         try:
-            if len(parts) != 8:
-                raise ValueError(f"expected 8 fields, got {len(parts)}")
-            q = np.array(parts[1:5], dtype=float)
-            t = np.array(parts[5:8], dtype=float)
-            if not np.isfinite(q).all() or not np.isfinite(t).all() or np.linalg.norm(q) == 0:
-                raise ValueError("non-finite values or a zero quaternion")
+            name, q, t = parse_pose_line(line)
         except ValueError as e:
             raise ValueError(f"{path}:{lineno}: malformed pose line {line!r}: {e}") from e
-        if parts[0] in poses:
-            raise ValueError(f"{path}:{lineno}: duplicate pose for {parts[0]!r}")
-        poses[parts[0]] = (quaternion_to_matrix(q), t)
+        if name in poses:
+            raise ValueError(f"{path}:{lineno}: duplicate pose for {name!r}")
+        poses[name] = (quaternion_to_matrix(q), t)
     return poses
+
+
+def parse_pose_line(line: str) -> tuple[str, np.ndarray, np.ndarray]:
+    """(name, quaternion wxyz, translation) of a results line; ValueError says what is wrong."""
+    parts = line.split()
+    if len(parts) != 8:
+        raise ValueError(f"expected 8 fields, got {len(parts)}")
+    q = np.array(parts[1:5], dtype=float)
+    t = np.array(parts[5:8], dtype=float)
+    if not np.isfinite(q).all() or not np.isfinite(t).all() or np.linalg.norm(q) == 0:
+        raise ValueError("non-finite values or a zero quaternion")
+    return parts[0], q, t
 
 
 def quaternion_to_matrix(q: np.ndarray) -> np.ndarray:

@@ -24,6 +24,8 @@ from pathlib import Path
 import h5py
 import numpy as np
 
+from .lock import locked
+
 logger = logging.getLogger(__name__)
 
 TMP_GROUP = ".incomplete"
@@ -55,10 +57,20 @@ def parse_pairs(path: str | Path) -> list[tuple[str, str]]:
         parts = line.split()
         if len(parts) != 2:
             raise ValueError(
-                f"{path}:{lineno}: malformed pairs line {line!r}, expected 'name0 name1'"
+                f"{path}:{lineno}: malformed pairs line {line!r}, expected 'name0 name1' "
+                "(image names cannot hold spaces)"
             )
+        for name in parts:
+            check_image_name(name, f"{path}:{lineno}")
         pairs.append((parts[0], parts[1]))
     return pairs
+
+
+def check_image_name(name: str, where: str | Path) -> str:
+    """An image name is a relative path inside the image folder: no `..`, not absolute."""
+    if name.startswith(("/", "\\")) or ".." in name.replace("\\", "/").split("/"):
+        raise ValueError(f"{where}: image name {name!r} points outside the image folder")
+    return name
 
 
 def data_lines(path: str | Path, what: str) -> Iterable[tuple[int, str]]:
@@ -99,10 +111,23 @@ def parse_queries_with_intrinsics(path: str | Path) -> list[tuple[str, object]]:
     for lineno, line in data_lines(path, "Query list"):
         parts = line.split()
         try:
+            if len(parts) < 5:
+                raise ValueError("expected 'name MODEL WIDTH HEIGHT PARAMS...'")
             name, model, width, height = parts[0], parts[1], int(parts[2]), int(parts[3])
+            check_image_name(name, "the query list")
+            if width <= 0 or height <= 0:
+                raise ValueError(f"image size {width} x {height}")
+            models = {m.name: m for m in pycolmap.CameraModelId.__members__.values()}
+            if model not in models or model == "INVALID":
+                raise ValueError(f"unknown camera model {model!r}")
             params = np.array(parts[4:], dtype=float)
+            expected = len(pycolmap.Camera.create_from_model_id(0, models[model], 1, 1, 1).params)
+            if len(params) != expected or not np.isfinite(params).all():
+                raise ValueError(
+                    f"{model} takes {expected} finite parameters, the line has {len(params)}"
+                )
             camera = pycolmap.Camera(model=model, width=width, height=height, params=params)
-        except Exception as e:
+        except ValueError as e:
             raise ValueError(f"{path}:{lineno}: malformed query line {line!r}: {e}") from e
         queries.append((name, camera))
     return queries
@@ -126,8 +151,63 @@ def atomic_output(path: str | Path) -> Iterator[Path]:
     try:
         yield tmp
         os.replace(tmp, path)
+    except OSError as e:
+        if e.filename is not None and Path(e.filename) != tmp:
+            raise
+        raise OSError(
+            e.errno,
+            f"Writing {path} failed ({e.strerror}): the disk may be full; "
+            f"{path.name} is kept as it was",
+        ) from e
     finally:
         tmp.unlink(missing_ok=True)
+
+
+@contextlib.contextmanager
+def atomic_dir(path: str | Path) -> Iterator[Path]:
+    """Yield a fresh folder `NAME.tmp` next to `path`, moved onto `path` if the block succeeds.
+
+    Holds the lock of `path` meanwhile (two runs would share the temporary folder). An old
+    `path` is first moved aside to `NAME.old`, so that a kill never leaves a half-deleted folder
+    where a complete one stood: at any moment `path` is complete or absent.
+    """
+    path = Path(path)
+    tmp, old = path.with_name(path.name + ".tmp"), path.with_name(path.name + ".old")
+    with locked(path):
+        for leftover in (tmp, old):
+            shutil.rmtree(leftover, ignore_errors=True)
+        tmp.mkdir(parents=True)
+        try:
+            yield tmp
+        except BaseException:
+            shutil.rmtree(tmp, ignore_errors=True)
+            raise
+        if path.exists():
+            os.replace(path, old)
+        os.replace(tmp, path)
+        shutil.rmtree(old, ignore_errors=True)
+
+
+def read_model(path: str | Path, what: str = "COLMAP model"):
+    """A `pycolmap.Reconstruction` from a folder, or an error naming it (missing, empty, not a
+    COLMAP model: an NVM file must first be converted with COLMAP's model_converter)."""
+    import pycolmap
+
+    path = Path(path)
+    if not path.is_dir():
+        raise FileNotFoundError(f"{what} folder not found: {path}")
+    files = [f"{k}{ext}" for ext in (".bin", ".txt") for k in ("cameras", "images", "points3D")]
+    if not any((path / f).exists() for f in files):
+        others = sorted(p.name for p in path.iterdir())[:5]
+        raise ValueError(
+            f"No COLMAP model (cameras, images, points3D .bin or .txt) in {path}; it holds "
+            f"{others or 'nothing'}. An NVM or other model must first be converted, e.g. with "
+            "`colmap model_converter`."
+        )
+    try:
+        return pycolmap.Reconstruction(str(path))
+    except Exception as e:  # pycolmap raises bare RuntimeErrors and ValueErrors of its own
+        raise ValueError(f"Cannot read the {what} in {path}: {e}") from e
 
 
 # --------------------------------------------------------------------------------------------
@@ -178,14 +258,20 @@ class H5Writer:
         self.path = Path(path)
         self.path.parent.mkdir(parents=True, exist_ok=True)
         self.partial = self.path.with_name(self.path.name + ".partial")
-        if not overwrite_file and self._resumable_partial():
-            self._open_partial("a")
-            return
-        self.partial.unlink(missing_ok=True)
-        if overwrite_file or not self.path.exists():
-            self._open_partial("w")
-        else:  # read the output in place until the first change: a no-op rerun never copies it
-            self.fd = open_h5(self.path)
+        self._lock = contextlib.ExitStack()
+        self._lock.enter_context(locked(self.path))  # one writer per file, see lock.py
+        try:
+            if not overwrite_file and self._resumable_partial():
+                self._open_partial("a")
+                return
+            self.partial.unlink(missing_ok=True)
+            if overwrite_file or not self.path.exists():
+                self._open_partial("w")
+            else:  # read the output in place until the first change: a no-op rerun never copies
+                self.fd = open_h5(self.path)
+        except BaseException:
+            self._lock.close()
+            raise
 
     def _resumable_partial(self) -> bool:
         """Whether an interrupted run left a `.partial` that reads (one a kill made unreadable
@@ -222,22 +308,24 @@ class H5Writer:
         attrs: dict[str, dict[str, object]] | None = None,
     ) -> None:
         """Write the group `name` with these datasets (and dataset attributes), replacing it."""
-        self._start_writing()
-        group = self.fd.create_group(TMP_GROUP)
-        for key, value in datasets.items():
-            dset = group.create_dataset(key, data=value)
-            for attr, attr_value in (attrs or {}).get(key, {}).items():
-                dset.attrs[attr] = attr_value
-        if name in self.fd:
-            del self.fd[name]
-        self.fd.move(TMP_GROUP, name)
-        self.fd.flush()
+        with self._failing_write(repr(name)):
+            self._start_writing()
+            group = self.fd.create_group(TMP_GROUP)
+            for key, value in datasets.items():
+                dset = group.create_dataset(key, data=value)
+                for attr, attr_value in (attrs or {}).get(key, {}).items():
+                    dset.attrs[attr] = attr_value
+            if name in self.fd:
+                del self.fd[name]
+            self.fd.move(TMP_GROUP, name)
+            self.fd.flush()
 
     def delete(self, name: str) -> None:
         """Remove the item (or group) `name`."""
-        self._start_writing()
-        del self.fd[name]
-        self.fd.flush()
+        with self._failing_write(repr(name)):
+            self._start_writing()
+            del self.fd[name]
+            self.fd.flush()
 
     def _start_writing(self) -> None:
         """On the first change of an append, move from reading the output to its copy."""
@@ -246,12 +334,38 @@ class H5Writer:
             shutil.copyfile(self.path, self.partial)
             self._open_partial("a")
 
+    @contextlib.contextmanager
+    def _failing_write(self, what: str) -> Iterator[None]:
+        """A write that fails in the OS (disk full, file too large, I/O error) leaves the file
+        in an unknown state: drop the copy, keep the last complete output, and say so."""
+        try:
+            yield
+        except OSError as e:
+            self._abort()
+            raise OSError(
+                e.errno,
+                f"Writing {what} to {self.path} failed ({e}); the disk may be full or the "
+                f"file too large. The last complete {self.path.name} is kept as it was, "
+                "without this run's new items",
+            ) from e
+
+    def _abort(self) -> None:
+        """Close without publishing: the copy is deleted and the output left as it was."""
+        with contextlib.suppress(Exception):
+            self.fd.close()
+        self.partial.unlink(missing_ok=True)
+        self._lock.close()
+
     def close(self) -> None:
         """Close the file and publish what was written as the output."""
+        if not self.fd.id.valid:  # aborted
+            return
         writing = self._writing
-        self.fd.close()
+        with self._failing_write("the file's metadata"):
+            self.fd.close()
         if writing:
             os.replace(self.partial, self.path)
+        self._lock.close()
 
     def __enter__(self) -> H5Writer:
         return self
@@ -286,37 +400,89 @@ def read_features(
     """One image's features as float32/int arrays: keypoints N x 2, descriptors D x N, scores,
     image_size, [scales, oris], and `uncertainty` (float, from the keypoints' attribute).
 
-    Raises KeyError naming the image and the file when the image is missing, and ValueError when
+    Raises KeyError naming the image and the file when the image is missing, and ValueError
+    naming them when the arrays break the layout of formats.md (`validate_features`) or when
     `descriptor_dim` is given and differs from the stored one. Pass an open `fd` to avoid
     reopening the file for every image.
     """
     with contextlib.ExitStack() as stack:
         if fd is None:
             fd = stack.enter_context(open_h5(path))
-        if name not in fd or not isinstance(fd[name], h5py.Group) or "keypoints" not in fd[name]:
-            raise KeyError(f"Image {name!r} is not in the features file {path}")
-        group = fd[name]
+        group = _feature_group(fd, path, name)
         out: dict[str, np.ndarray] = {}
         try:
             for key, dset in group.items():
+                if not isinstance(dset, h5py.Dataset):
+                    raise ValueError(f"{key!r} is a group, not an array")
                 value = dset[()]
                 out[key] = value.astype(np.float32) if value.dtype.kind == "f" else value
             out["uncertainty"] = float(group["keypoints"].attrs.get("uncertainty", 1.0))
-        except OSError as e:
+        except (OSError, ValueError, TypeError) as e:
             raise CorruptFileError(f"Cannot read image {name!r} from {path} (corrupt?): {e}") from e
-    if "descriptors" in out and out["descriptors"].ndim != 2:
-        raise ValueError(f"Descriptors of {name!r} in {path} are not D x N: {out['descriptors']}")
+    validate_features(out, name, path)
     if descriptor_dim is not None:
         check_descriptor_dim(out, descriptor_dim, name, path)
     return out
 
 
+def _feature_group(fd: h5py.File, path: str | Path, name: str) -> h5py.Group:
+    if name not in fd or not isinstance(fd[name], h5py.Group):
+        raise KeyError(f"Image {name!r} is not in the features file {path}")
+    if not isinstance(fd[name].get("keypoints"), h5py.Dataset):
+        raise ValueError(f"Image {name!r} in {path} has no 'keypoints' dataset")
+    return fd[name]
+
+
+def validate_features(features: dict, name: str, path: str | Path) -> None:
+    """Raise ValueError naming the image and the file when its arrays break formats.md:
+    keypoints N x 2 finite floats inside `image_size`, descriptors D x N finite floats, one
+    score / scale / orientation per keypoint."""
+
+    def fail(what: str) -> None:
+        raise ValueError(f"Image {name!r} in {path}: {what}")
+
+    kpts = features["keypoints"]
+    if kpts.dtype.kind != "f" or kpts.ndim != 2 or kpts.shape[1] != 2:
+        fail(f"keypoints must be N x 2 floats, got {kpts.shape} {kpts.dtype}")
+    if not np.isfinite(kpts).all():
+        fail(f"{np.count_nonzero(~np.isfinite(kpts).all(1))} keypoints are NaN or infinite")
+    n = len(kpts)
+    desc = features.get("descriptors")
+    if desc is not None:
+        if desc.dtype.kind != "f" or desc.ndim != 2:
+            fail(f"descriptors must be a D x N float array, got {desc.shape} {desc.dtype}")
+        if desc.shape[1] != n:
+            flipped = " (stored N x D? hloc stores D x N)" if desc.shape[0] == n else ""
+            fail(f"descriptors are {desc.shape} for {n} keypoints{flipped}")
+        if not np.isfinite(desc).all():
+            fail("descriptors hold NaN or infinite values")
+    for key in ("scores", "scales", "oris"):
+        if key in features and np.shape(features[key]) != (n,):
+            fail(f"{key} has shape {np.shape(features[key])}, expected ({n},)")
+    size = features.get("image_size")
+    if size is None:
+        fail("no 'image_size' (width, height) dataset")
+    size = np.asarray(size)
+    if size.shape != (2,) or size.dtype.kind not in "iuf" or not (size > 0).all():
+        fail(f"image_size must be (width, height) > 0, got {size}")
+    # Keypoint centres lie in [-0.5, size - 0.5]; float16 storage rounds by up to size / 2048.
+    tol = 1.0 + float(size.max()) / 1024
+    if n and ((kpts < -0.5 - tol).any() or (kpts > size - 0.5 + tol).any()):
+        outside = np.count_nonzero(((kpts < -0.5 - tol) | (kpts > size - 0.5 + tol)).any(1))
+        fail(f"{outside} keypoints lie outside the {size[0]} x {size[1]} image")
+
+
 def read_keypoints(path: str | Path, name: str) -> np.ndarray:
-    """Only the N x 2 keypoints of an image (hloc's get_keypoints), float32."""
+    """Only the N x 2 keypoints of an image (hloc's get_keypoints), float32, checked as in
+    `validate_features` (without the descriptors)."""
     with open_h5(path) as fd:
-        if name not in fd or "keypoints" not in fd[name]:
-            raise KeyError(f"Image {name!r} is not in the features file {path}")
-        return fd[name]["keypoints"][()].astype(np.float32)
+        group = _feature_group(fd, path, name)
+        try:
+            features = {k: group[k][()] for k in ("keypoints", "image_size") if k in group}
+        except (OSError, ValueError, TypeError) as e:
+            raise CorruptFileError(f"Cannot read image {name!r} from {path} (corrupt?): {e}") from e
+    validate_features(features, name, path)
+    return features["keypoints"].astype(np.float32)
 
 
 def check_descriptor_dim(features: dict, expected: int, name: str, path: str | Path) -> None:
@@ -367,21 +533,68 @@ def write_matches(
 
 
 def read_matches(
-    path: str | Path, name0: str, name1: str, *, fd: h5py.File | None = None
+    path: str | Path,
+    name0: str,
+    name1: str,
+    *,
+    fd: h5py.File | None = None,
+    num_keypoints: tuple[int, int] | None = None,
 ) -> tuple[np.ndarray, np.ndarray]:
     """Matches of a pair as (M x 2 int64 index pairs into image 0 and 1, M float32 scores).
 
-    Accepts '/' or '_' keys and a pair stored reversed (the columns are then swapped).
+    Accepts '/' or '_' keys and a pair stored reversed (the columns are then swapped). Raises
+    ValueError naming the pair and the file when the arrays break formats.md, or, given the
+    keypoint counts of the two images, when they do not fit them.
     """
     with contextlib.ExitStack() as stack:
         if fd is None:
             fd = stack.enter_context(open_h5(path))
         key, reverse = find_pair(fd, name0, name1)
-        matches0 = fd[key]["matches0"][()].astype(np.int64)
-        scores0 = fd[key]["matching_scores0"][()].astype(np.float32)
+        try:
+            matches0 = fd[key]["matches0"][()]
+            scores0 = fd[key].get("matching_scores0")
+            scores0 = None if scores0 is None else scores0[()]
+        except (OSError, ValueError, TypeError) as e:
+            raise CorruptFileError(f"Cannot read pair {key!r} from {path} (corrupt?): {e}") from e
+    sizes = None if num_keypoints is None else num_keypoints[::-1] if reverse else num_keypoints
+    validate_matches(matches0, scores0, f"Pair {key!r} in {path}", sizes)
+    matches0 = matches0.astype(np.int64)
     idx = np.where(matches0 != -1)[0]
     matches = np.stack([idx, matches0[idx]], -1)
-    scores = scores0[idx]
+    scores = scores0.astype(np.float32)[idx]
     if reverse:
         matches = np.flip(matches, -1).copy()
     return matches, scores
+
+
+def validate_matches(
+    matches0: np.ndarray,
+    scores0: np.ndarray | None,
+    where: str,
+    num_keypoints: tuple[int, int] | None = None,
+) -> None:
+    """Raise ValueError (`where`: the pair and file) unless matches0 is N0 integers in
+    [-1, N1) and matching_scores0 N0 finite numbers."""
+    if matches0.ndim != 1 or matches0.dtype.kind not in "iu":
+        raise ValueError(
+            f"{where}: matches0 must be a 1-D integer array, got {matches0.shape} {matches0.dtype}"
+        )
+    if scores0 is None:
+        raise ValueError(f"{where}: no 'matching_scores0' dataset")
+    if scores0.shape != matches0.shape or scores0.dtype.kind not in "iuf":
+        raise ValueError(
+            f"{where}: matching_scores0 is {scores0.shape} {scores0.dtype} "
+            f"for {matches0.shape} matches0"
+        )
+    if not np.isfinite(scores0).all():
+        raise ValueError(f"{where}: matching_scores0 holds NaN or infinite values")
+    if len(matches0) and matches0.min() < -1:
+        raise ValueError(f"{where}: matches0 holds {matches0.min()}, below -1 (unmatched)")
+    if num_keypoints is not None:
+        n0, n1 = num_keypoints
+        if len(matches0) != n0:
+            raise ValueError(f"{where}: matches0 has {len(matches0)} entries for {n0} keypoints")
+        if len(matches0) and matches0.max() >= n1:
+            raise ValueError(
+                f"{where}: matches0 points to keypoint {matches0.max()} of an image with {n1}"
+            )

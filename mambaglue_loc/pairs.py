@@ -50,7 +50,7 @@ def _names_of(
     """Image names from a list, else a model, else a features file, then filtered by prefix."""
     out = _read_names(names)
     if out is None and model is not None:
-        out = sorted(image.name for image in _read_model(model).images.values())
+        out = sorted(image.name for image in io.read_model(model).images.values())
     if out is None and features is not None:
         out = io.list_images(features)
     if out is None:
@@ -59,18 +59,6 @@ def _names_of(
         prefixes = (prefix,) if isinstance(prefix, str) else tuple(prefix)
         out = [n for n in out if n.startswith(prefixes)]
     return list(dict.fromkeys(out))
-
-
-def _read_model(path: str | Path):
-    import pycolmap
-
-    path = Path(path)
-    if not path.is_dir():
-        raise FileNotFoundError(f"COLMAP model folder not found: {path}")
-    try:
-        return pycolmap.Reconstruction(str(path))
-    except Exception as e:
-        raise ValueError(f"Cannot read the COLMAP model in {path}: {e}") from e
 
 
 def top_k_pairs(
@@ -113,7 +101,7 @@ def pairs_from_poses(
     model: str | Path, output: str | Path, num_matched: int, rotation_threshold: float = 30.0
 ) -> Path:
     """hloc's pairs_from_poses: nearest camera centres among similar viewing directions."""
-    images = [im for im in _read_model(model).images.values() if im.has_pose]
+    images = [im for im in io.read_model(model).images.values() if im.has_pose]
     images.sort(key=lambda im: im.name)
     if not images:
         raise ValueError(f"The model {model} has no posed images")
@@ -130,7 +118,7 @@ def pairs_from_poses(
 
 def pairs_from_covisibility(model: str | Path, output: str | Path, num_matched: int) -> Path:
     """For each image, the images that observe most of its 3D points (hloc's covisibility)."""
-    rec = _read_model(model)
+    rec = io.read_model(model)
     if rec.num_points3D() == 0:
         raise ValueError(f"The model {model} has no 3D points, covisibility needs them")
     viewers = {

@@ -16,7 +16,6 @@ from __future__ import annotations
 import argparse
 import contextlib
 import logging
-import os
 import shutil
 from collections.abc import Iterable
 from pathlib import Path
@@ -27,7 +26,15 @@ import numpy as np
 import pycolmap
 from tqdm import tqdm
 
-from .io import open_h5, parse_pairs, read_features, read_keypoints, read_matches
+from .io import (
+    atomic_dir,
+    open_h5,
+    parse_pairs,
+    read_features,
+    read_keypoints,
+    read_matches,
+    read_model,
+)
 from .matching import dedupe_pairs
 
 logger = logging.getLogger(__name__)
@@ -87,13 +94,18 @@ def image_ids_from_database(database_path: Path) -> dict[str, int]:
 
 def import_features(
     image_ids: dict[str, int], database_path: Path, features: Path, *, overwrite: bool = False
-) -> None:
-    """Write the keypoints of every image of `image_ids` into the database (+0.5 shift)."""
+) -> dict[str, int]:
+    """Write the keypoints of every image of `image_ids` into the database (+0.5 shift).
+
+    Returns the number of keypoints of each image, which `import_matches` checks against.
+    """
     logger.info("Importing keypoints of %d images into %s.", len(image_ids), database_path)
+    counts = {}
     with pycolmap.Database.open(database_path) as db, open_h5(features) as fd:
         for name, image_id in tqdm(image_ids.items(), desc="keypoints", smoothing=0.1):
             keypoints = read_features(features, name, fd=fd)["keypoints"].astype(np.float32)
             keypoints = np.ascontiguousarray(keypoints + COLMAP_SHIFT)
+            counts[name] = len(keypoints)
             if db.exists_keypoints(image_id):
                 if not overwrite:
                     raise ValueError(
@@ -103,6 +115,7 @@ def import_features(
                 db.update_keypoints(image_id, keypoints)
             else:
                 db.write_keypoints(image_id, keypoints)
+    return counts
 
 
 def _unique_pairs(
@@ -117,9 +130,15 @@ def _unique_pairs(
 
 
 def _read_filtered_matches(
-    matches_path: Path, fd: h5py.File, name0: str, name1: str, min_match_score: float | None
+    matches_path: Path,
+    fd: h5py.File,
+    name0: str,
+    name1: str,
+    min_match_score: float | None,
+    num_keypoints: dict[str, int] | None,
 ) -> np.ndarray:
-    matches, scores = read_matches(matches_path, name0, name1, fd=fd)
+    sizes = None if num_keypoints is None else (num_keypoints[name0], num_keypoints[name1])
+    matches, scores = read_matches(matches_path, name0, name1, fd=fd, num_keypoints=sizes)
     if min_match_score is not None:
         matches = matches[scores > min_match_score]
     return np.ascontiguousarray(matches, dtype=np.uint32).reshape(-1, 2)
@@ -161,11 +180,14 @@ def import_matches(
     features: Path | None = None,
     max_error: float = 4.0,
     overwrite: bool = False,
+    num_keypoints: dict[str, int] | None = None,
 ) -> list[tuple[str, str]]:
     """Write the raw matches of each pair; with `reference`, also the verified two-view geometry.
 
     With a reference model (known poses) the inliers of the epipolar check are written as the
-    pair's two-view geometry, so no RANSAC is needed. Returns the imported pairs.
+    pair's two-view geometry, so no RANSAC is needed. Given `num_keypoints` (what
+    `import_features` returns), matches that do not fit the keypoints are refused with an
+    error naming the pair, before COLMAP sees them. Returns the imported pairs.
     """
     pairs = _unique_pairs(parse_pairs(pairs_path), image_ids, pairs_path)
     logger.info("Importing matches of %d pairs into %s.", len(pairs), database_path)
@@ -180,7 +202,9 @@ def import_matches(
     with pycolmap.Database.open(database_path) as db, open_h5(matches_path) as fd:
         for name0, name1 in tqdm(pairs, desc="matches", smoothing=0.1):
             id0, id1 = image_ids[name0], image_ids[name1]
-            matches = _read_filtered_matches(matches_path, fd, name0, name1, min_match_score)
+            matches = _read_filtered_matches(
+                matches_path, fd, name0, name1, min_match_score, num_keypoints
+            )
             if db.exists_matches(id0, id1):
                 if not overwrite:
                     raise ValueError(
@@ -251,12 +275,6 @@ def colmap_logging(verbose: bool = False):
         pycolmap.logging.minloglevel = previous
 
 
-def _replace_dir(tmp_dir: Path, output_dir: Path) -> None:
-    if output_dir.exists():
-        shutil.rmtree(output_dir)
-    os.replace(tmp_dir, output_dir)
-
-
 def _is_model(path: Path) -> bool:
     return any((path / f"points3D{ext}").exists() for ext in (".bin", ".txt"))
 
@@ -299,48 +317,53 @@ def main(
     for path in (reference_model, features, matches, pairs, image_dir):
         if not Path(path).exists():
             raise FileNotFoundError(f"Triangulation input not found: {path}")
-    reference = pycolmap.Reconstruction(reference_model)
+    reference = read_model(reference_model, "reference model")
     if reference.num_images() == 0:
         raise ValueError(f"Reference model {reference_model} has no images.")
+    unposed = sorted(image.name for image in reference.images.values() if not image.has_pose)
+    if unposed:
+        raise ValueError(
+            f"{len(unposed)} images of the reference model {reference_model} have no pose "
+            f"(e.g. {unposed[0]!r}): triangulation needs known poses; use `reconstruct`, or "
+            "remove them from the model"
+        )
 
-    tmp_dir = sfm_dir.with_name(sfm_dir.name + ".tmp")
-    shutil.rmtree(tmp_dir, ignore_errors=True)
-    tmp_dir.mkdir(parents=True)
-    database = tmp_dir / "database.db"
-    image_ids = create_db_from_model(reference, database)
-    import_features(image_ids, database, Path(features))
-    by_poses = conf["verification"] == "poses"
-    import_matches(
-        image_ids,
-        database,
-        Path(pairs),
-        Path(matches),
-        min_match_score=conf["min_match_score"],
-        reference=reference if by_poses else None,
-        features=Path(features),
-        max_error=conf["max_error"],
-    )
-    if not by_poses:
-        verify_with_colmap(database, Path(pairs), conf["max_error"], verbose=verbose)
-
-    logger.info("Triangulating points with known poses.")
-    with colmap_logging(verbose):
-        model = pycolmap.triangulate_points(
-            reference,
+    with atomic_dir(sfm_dir) as tmp_dir:
+        database = tmp_dir / "database.db"
+        image_ids = create_db_from_model(reference, database)
+        counts = import_features(image_ids, database, Path(features))
+        by_poses = conf["verification"] == "poses"
+        import_matches(
+            image_ids,
             database,
-            Path(image_dir),
-            tmp_dir,
-            clear_points=True,
-            options=_mapper_options(mapper_options, known_poses=True),
+            Path(pairs),
+            Path(matches),
+            min_match_score=conf["min_match_score"],
+            reference=reference if by_poses else None,
+            features=Path(features),
+            max_error=conf["max_error"],
+            num_keypoints=counts,
         )
-    if model.num_points3D() == 0:
-        raise RuntimeError(
-            f"Triangulation produced no 3D points (pairs {pairs}, matches {matches}); "
-            "check that the pairs overlap and the matches are correct."
-        )
-    _log_model(model)
-    model.write(tmp_dir)
-    _replace_dir(tmp_dir, sfm_dir)
+        if not by_poses:
+            verify_with_colmap(database, Path(pairs), conf["max_error"], verbose=verbose)
+
+        logger.info("Triangulating points with known poses.")
+        with colmap_logging(verbose):
+            model = pycolmap.triangulate_points(
+                reference,
+                database,
+                Path(image_dir),
+                tmp_dir,
+                clear_points=True,
+                options=_mapper_options(mapper_options, known_poses=True),
+            )
+        if model.num_points3D() == 0:
+            raise RuntimeError(
+                f"Triangulation produced no 3D points (pairs {pairs}, matches {matches}); "
+                "check that the pairs overlap and the matches are correct."
+            )
+        _log_model(model)
+        model.write(tmp_dir)
     return sfm_dir
 
 
@@ -375,40 +398,43 @@ def reconstruct(
     if not image_list:
         raise ValueError(f"No images to reconstruct (pairs file {pairs} is empty).")
 
-    tmp_dir = sfm_dir.with_name(sfm_dir.name + ".tmp")
-    shutil.rmtree(tmp_dir, ignore_errors=True)
-    (tmp_dir / "models").mkdir(parents=True)
-    database = tmp_dir / "database.db"
-    pycolmap.Database.open(database).close()  # import_images needs an existing database
-    pycolmap.import_images(
-        database, image_dir, getattr(pycolmap.CameraMode, camera_mode), image_names=image_list
-    )
-    image_ids = image_ids_from_database(database)
-    missing = sorted(set(image_list) - set(image_ids))
-    if missing:
-        raise FileNotFoundError(f"Images not found or unreadable in {image_dir}: {missing[:5]}")
-    import_features(image_ids, database, Path(features))
-    import_matches(
-        image_ids, database, Path(pairs), Path(matches), min_match_score=conf["min_match_score"]
-    )
-    verify_with_colmap(database, Path(pairs), conf["max_error"], verbose=verbose)
-
-    logger.info("Running incremental mapping on %d images.", len(image_ids))
-    with colmap_logging(verbose):
-        models = pycolmap.incremental_mapping(
-            database,
-            image_dir,
-            tmp_dir / "models",
-            options=_mapper_options(mapper_options, known_poses=False),
+    with atomic_dir(sfm_dir) as tmp_dir:
+        (tmp_dir / "models").mkdir()
+        database = tmp_dir / "database.db"
+        pycolmap.Database.open(database).close()  # import_images needs an existing database
+        pycolmap.import_images(
+            database, image_dir, getattr(pycolmap.CameraMode, camera_mode), image_names=image_list
         )
-    if not models:
-        raise RuntimeError(f"Incremental mapping found no model for the images of {pairs}.")
-    largest = max(models.values(), key=lambda m: m.num_reg_images())
-    logger.info("Largest of %d models:", len(models))
-    _log_model(largest)
-    shutil.rmtree(tmp_dir / "models")
-    largest.write(tmp_dir)
-    _replace_dir(tmp_dir, sfm_dir)
+        image_ids = image_ids_from_database(database)
+        missing = sorted(set(image_list) - set(image_ids))
+        if missing:
+            raise FileNotFoundError(f"Images not found or unreadable in {image_dir}: {missing[:5]}")
+        counts = import_features(image_ids, database, Path(features))
+        import_matches(
+            image_ids,
+            database,
+            Path(pairs),
+            Path(matches),
+            min_match_score=conf["min_match_score"],
+            num_keypoints=counts,
+        )
+        verify_with_colmap(database, Path(pairs), conf["max_error"], verbose=verbose)
+
+        logger.info("Running incremental mapping on %d images.", len(image_ids))
+        with colmap_logging(verbose):
+            models = pycolmap.incremental_mapping(
+                database,
+                image_dir,
+                tmp_dir / "models",
+                options=_mapper_options(mapper_options, known_poses=False),
+            )
+        if not models:
+            raise RuntimeError(f"Incremental mapping found no model for the images of {pairs}.")
+        largest = max(models.values(), key=lambda m: m.num_reg_images())
+        logger.info("Largest of %d models:", len(models))
+        _log_model(largest)
+        shutil.rmtree(tmp_dir / "models")
+        largest.write(tmp_dir)
     return sfm_dir
 
 
@@ -435,7 +461,7 @@ def import_into_database(
     if missing:
         raise KeyError(f"Images of {pairs} not in database {database_path}: {missing[:5]}")
     used = {name: image_ids[name] for name in names}
-    import_features(used, database_path, Path(features), overwrite=overwrite)
+    counts = import_features(used, database_path, Path(features), overwrite=overwrite)
     import_matches(
         used,
         database_path,
@@ -443,6 +469,7 @@ def import_into_database(
         Path(matches),
         min_match_score=min_match_score,
         overwrite=overwrite,
+        num_keypoints=counts,
     )
     if verify:
         verify_with_colmap(database_path, Path(pairs), verbose=verbose)

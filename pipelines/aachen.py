@@ -23,7 +23,8 @@ import pycolmap
 from mambaglue_loc import evaluation, localization, pairs, triangulation, visualization
 from mambaglue_loc.extraction import confs as extractor_confs
 from mambaglue_loc.extraction import extract_features
-from mambaglue_loc.io import parse_pairs, parse_queries_with_intrinsics
+from mambaglue_loc.io import parse_pairs, parse_queries_with_intrinsics, read_model
+from mambaglue_loc.lock import locked
 from mambaglue_loc.matching import confs as matcher_confs
 from mambaglue_loc.matching import match_features
 from mambaglue_loc.presets import load_preset, merge
@@ -61,6 +62,18 @@ def find_reference_model(dataset: Path) -> Path:
 
 
 def run(
+    matcher: str, dataset: Path | None = None, outputs: Path | None = None, **options: Any
+) -> dict[str, Any]:
+    """Run the whole flow (`_run`: its options and what it returns) holding the lock of the
+    outputs folder: a second run on the same folder stops at once, naming the running one."""
+    conf = merge(load_preset("pipelines", "aachen"), options.get("conf"))
+    outputs = Path(outputs if outputs is not None else conf["outputs"])
+    outputs.mkdir(parents=True, exist_ok=True)
+    with locked(outputs):
+        return _run(matcher, dataset, outputs, **options)
+
+
+def _run(
     matcher: str,
     dataset: Path | None = None,
     outputs: Path | None = None,
@@ -107,7 +120,9 @@ def run(
     results = outputs / f"Aachen_{tag}_vlad{conf['num_loc']}.txt"
 
     with timed("features", timings):
-        db_names = sorted(im.name for im in pycolmap.Reconstruction(reference).images.values())
+        db_names = sorted(
+            im.name for im in read_model(reference, "reference model").images.values()
+        )
         extract_features(
             conf["extractor"], images, image_list=db_names + query_names, feature_path=features_path
         )

@@ -20,7 +20,7 @@ REPO = Path(__file__).resolve().parents[1]
 def features(n: int, dim: int = 128, seed: int = 0) -> dict:
     rng = np.random.default_rng(seed)
     return {
-        "keypoints": rng.uniform(0, 300, (n, 2)).astype(np.float32),
+        "keypoints": rng.uniform(0, [319, 239], (n, 2)).astype(np.float32),
         "descriptors": rng.random((dim, n)).astype(np.float32),
         "scores": rng.random(n).astype(np.float32),
         "scales": rng.random(n).astype(np.float32),
