@@ -14,8 +14,10 @@ temporary file and moved with `os.replace`.
 from __future__ import annotations
 
 import contextlib
+import errno
 import logging
 import os
+import resource
 import shutil
 import tempfile
 from collections.abc import Iterable, Iterator
@@ -27,6 +29,9 @@ import numpy as np
 from .lock import locked
 
 logger = logging.getLogger(__name__)
+
+ROOM_MARGIN = 256 * 1024
+"""Bytes of free space (and file size limit) kept beyond an item's arrays, for HDF5's metadata."""
 
 TMP_GROUP = ".incomplete"
 """Root-level scratch group that holds the item being written; never a valid image name."""
@@ -310,6 +315,7 @@ class H5Writer:
         """Write the group `name` with these datasets (and dataset attributes), replacing it."""
         with self._failing_write(repr(name)):
             self._start_writing()
+            self._ensure_room(sum(np.asarray(v).nbytes for v in datasets.values()))
             group = self.fd.create_group(TMP_GROUP)
             for key, value in datasets.items():
                 dset = group.create_dataset(key, data=value)
@@ -331,8 +337,22 @@ class H5Writer:
         """On the first change of an append, move from reading the output to its copy."""
         if not self._writing:
             self.fd.close()
+            self._ensure_room(self.path.stat().st_size)
             shutil.copyfile(self.path, self.partial)
             self._open_partial("a")
+
+    def _ensure_room(self, nbytes: int) -> None:
+        """Refuse a write that the disk or the file size limit (RLIMIT_FSIZE) cannot hold,
+        before HDF5 starts it: HDF5 does not survive a failed write (h5py then crashes the
+        process when it exits), so the check comes first, with a margin for its metadata."""
+        need = nbytes + ROOM_MARGIN + nbytes // 8
+        disk = os.statvfs(self.partial.parent)
+        if disk.f_bavail * disk.f_frsize < need:
+            raise OSError(errno.ENOSPC, f"{need} bytes needed, the disk has less")
+        limit = resource.getrlimit(resource.RLIMIT_FSIZE)[0]
+        size = self.partial.stat().st_size if self.partial.exists() else 0
+        if limit != resource.RLIM_INFINITY and size + need > limit:
+            raise OSError(errno.EFBIG, f"{size + need} bytes exceed the file size limit {limit}")
 
     @contextlib.contextmanager
     def _failing_write(self, what: str) -> Iterator[None]:
@@ -340,11 +360,12 @@ class H5Writer:
         in an unknown state: drop the copy, keep the last complete output, and say so."""
         try:
             yield
-        except OSError as e:
+        except (OSError, RuntimeError) as e:  # h5py raises RuntimeError for some failed writes
             self._abort()
+            reason = getattr(e, "strerror", None) or e
             raise OSError(
-                e.errno,
-                f"Writing {what} to {self.path} failed ({e}); the disk may be full or the "
+                getattr(e, "errno", None) or errno.EIO,
+                f"Writing {what} to {self.path} failed ({reason}); the disk may be full or the "
                 f"file too large. The last complete {self.path.name} is kept as it was, "
                 "without this run's new items",
             ) from e
