@@ -63,7 +63,7 @@ def kind_of(path: Path) -> str:
             first = next((line for _, line in io.data_lines(path, "File")), "")
         except (OSError, UnicodeDecodeError):
             return "unknown"
-        return {2: "pairs", 8: "results"}.get(len(first.split()), "unknown")
+        return "results" if len(first.split()) == 8 else "pairs"
     return "unknown"
 
 

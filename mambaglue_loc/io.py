@@ -215,6 +215,34 @@ def read_model(path: str | Path, what: str = "COLMAP model"):
         raise ValueError(f"Cannot read the {what} in {path}: {e}") from e
 
 
+def load_torch_file(
+    path: str | Path, what: str = "weights", *, map_location="cpu", trusted: bool = False
+) -> dict:
+    """A torch file (weights, a training checkpoint) as a dict, loaded with `weights_only=True`:
+    tensors, numbers, strings and containers only, so that no code in the file runs. A pickle
+    holding other objects is refused unless `trusted`; a truncated or foreign file raises
+    ValueError naming it."""
+    import pickle
+
+    import torch
+
+    try:
+        obj = torch.load(path, map_location=map_location, weights_only=not trusted)
+    except pickle.UnpicklingError as e:
+        raise ValueError(
+            f"Refused to load the {what} {path}: it holds Python objects besides tensors, and "
+            f"unpickling them could run code (torch said: {str(e).splitlines()[0]}). "
+            "Load only files you trust, through the option that says so."
+        ) from None
+    except (RuntimeError, EOFError, OSError, ValueError) as e:
+        raise ValueError(
+            f"Cannot read the {what} {path}: truncated, or not a torch file ({e})"
+        ) from None
+    if not isinstance(obj, dict):
+        raise ValueError(f"The {what} {path} holds a {type(obj).__name__}, not a dict")
+    return obj
+
+
 # --------------------------------------------------------------------------------------------
 # HDF5 files
 

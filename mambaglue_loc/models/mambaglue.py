@@ -24,6 +24,7 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
+from ..io import load_torch_file
 from .scan import selective_scan, softplus_inverse
 
 logger = logging.getLogger(__name__)
@@ -563,7 +564,7 @@ class MambaGlue(nn.Module):
                 f"No weights at {path}. Shipped weights live in {WEIGHTS_DIR}; train new ones with "
                 "`python -m mambaglue_loc.train`, or pass weights=None for an untrained model."
             )
-        checkpoint = torch.load(path, map_location="cpu", weights_only=True)
+        checkpoint = load_torch_file(path, "weights")
         checkpoint["path"] = path
         return checkpoint
 

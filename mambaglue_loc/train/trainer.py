@@ -26,6 +26,7 @@ import yaml
 from tqdm import tqdm
 
 from ..geometry import corner_error, estimate_homography
+from ..io import load_torch_file
 from ..models.mambaglue import PRESETS, MambaGlue, filter_matches
 from ..precision import autocast
 from ..presets import CONFIG_DIR, merge
@@ -274,10 +275,12 @@ def train(
     device: str | None = None,
     stop_after: int | None = None,
     max_minutes: float | None = None,
+    trust_checkpoint: bool = False,
 ) -> Path | None:
     """Run (or resume) the training described by `conf` into `output`; returns the weights,
     or None when it stopped early (at global step `stop_after` or after `max_minutes`) with a
-    checkpoint that `resume=True` continues from."""
+    checkpoint that `resume=True` continues from. The checkpoint loads with
+    `weights_only=True` (no code in it runs) unless `trust_checkpoint`."""
     deadline = None if max_minutes is None else time.monotonic() + 60 * max_minutes
     device = torch.device(device or ("cuda" if torch.cuda.is_available() else "cpu"))
     checkpoint_path = output / "checkpoint.pth"
@@ -285,7 +288,9 @@ def train(
     model = build_model(conf["model"]).to(device)
     step, optimizer_state = 0, None
     if resume and checkpoint_path.exists():
-        checkpoint = torch.load(checkpoint_path, map_location=device, weights_only=False)
+        checkpoint = load_torch_file(
+            checkpoint_path, "training checkpoint", map_location=device, trusted=trust_checkpoint
+        )
         model.load_state_dict(checkpoint["model"])
         step, optimizer_state = checkpoint["step"], checkpoint["optimizer"]
         logger.info("Resuming %s at step %d", output, step)
@@ -433,6 +438,11 @@ def main(argv: list[str] | None = None) -> Path | None:
         default=[],
         help="conf overrides, e.g. stages.0.steps=20",
     )
+    parser.add_argument(
+        "--trust_checkpoint",
+        action="store_true",
+        help="resume from a checkpoint holding Python objects besides tensors (runs its code)",
+    )
     args = parser.parse_args(argv)
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(levelname)s %(message)s")
     if args.threads:
@@ -445,4 +455,5 @@ def main(argv: list[str] | None = None) -> Path | None:
         args.device,
         stop_after=args.stop_at,
         max_minutes=args.max_minutes,
+        trust_checkpoint=args.trust_checkpoint,
     )
