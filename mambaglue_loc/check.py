@@ -48,7 +48,8 @@ def _listed(names: list) -> str:
 
 
 def kind_of(path: Path) -> str:
-    """features | matches | pairs | results | model | folder | unknown, from the content."""
+    """features | matches | pairs | results | queries | model | folder | unknown, from the
+    content."""
     if path.is_dir():
         return "model" if any(path.glob("images.*")) else "folder"
     if path.suffix in (".h5", ".hdf5", ".partial") or path.name.endswith(".h5.partial"):
@@ -63,7 +64,10 @@ def kind_of(path: Path) -> str:
             first = next((line for _, line in io.data_lines(path, "File")), "")
         except (OSError, UnicodeDecodeError):
             return "unknown"
-        return "results" if len(first.split()) == 8 else "pairs"
+        fields = first.split()
+        if len(fields) > 4 and fields[1].isidentifier():  # `name MODEL W H params...`
+            return "queries"
+        return "results" if len(fields) == 8 else "pairs"
     return "unknown"
 
 
@@ -210,6 +214,14 @@ def check_results(path: Path, report: Report) -> None:
         report.warn(path, "holds no poses")
 
 
+def check_queries(path: Path, report: Report) -> None:
+    """A query list with intrinsics, read as localization reads it."""
+    try:
+        io.parse_queries_with_intrinsics(path)
+    except (OSError, ValueError, UnicodeDecodeError) as e:
+        report.problem(path, str(e).replace(f"{path}:", "line "))
+
+
 def check_model(path: Path, report: Report, counts: dict[str, int] | None = None) -> None:
     """A COLMAP model: readable, and its images' keypoints those of the features file."""
     try:
@@ -225,7 +237,7 @@ def check_model(path: Path, report: Report, counts: dict[str, int] | None = None
     wrong = [
         f"{im.name} ({im.num_points2D()} vs {counts[im.name]})"
         for im in model.images.values()
-        if im.name in counts and im.num_points2D() != counts[im.name]
+        if im.name in counts and im.num_points2D() not in (0, counts[im.name])  # 0: no points yet
     ]
     if wrong:
         report.problem(path, f"images whose keypoints differ from the features: {_listed(wrong)}")
@@ -281,6 +293,8 @@ def check_folder(folder: Path, report: Report) -> None:
             )
         elif kind == "results":
             check_results(path, report)
+        elif kind == "queries":
+            check_queries(path, report)
         elif kind == "model":
             check_model(path, report, _features_for(path, features))
         elif kind == "folder" and path.suffix in (".tmp", ".old"):
@@ -344,6 +358,8 @@ def check(path: str | Path, features: Path | None = None, pairs: Path | None = N
         check_pairs(path, report, set(counts) if counts else None)
     elif kind == "results":
         check_results(path, report)
+    elif kind == "queries":
+        check_queries(path, report)
     elif kind == "model":
         check_model(path, report, counts)
     else:

@@ -10,6 +10,7 @@ from pathlib import Path
 import cv2
 import h5py
 import numpy as np
+import pycolmap
 import pytest
 import torch
 import toy_scene
@@ -307,3 +308,88 @@ def test_training_checkpoint_loads_weights_only_unless_trusted(tmp_path):
     with pytest.raises(ValueError, match="Refused to load the training checkpoint"):
         trainer.train(conf, tmp_path, resume=True)
     assert io.load_torch_file(tmp_path / "checkpoint.pth", trusted=True)["model"] == {}
+
+
+RESULTS_MUTATIONS = {
+    "7 fields": ("q.jpg 1 0 0 0 1 2\n", "line 1: expected 8 fields"),
+    "NaN": ("q.jpg 1 0 0 0 nan 2 3\n", "line 1: non-finite"),
+    "not a number": ("q.jpg 1 0 0 zero 1 2 3\n", "line 1: could not convert"),
+    "second pose": ("q.jpg 1 0 0 0 1 2 3\nq.jpg 1 0 0 0 1 2 3\n", "line 2: a second pose"),
+}
+
+
+@pytest.mark.parametrize("mutation", RESULTS_MUTATIONS)
+def test_check_results_mutations(tmp_path, mutation, capsys):
+    text, message = RESULTS_MUTATIONS[mutation]
+    path = tmp_path / "results.txt"
+    path.write_text("good.jpg 1 0 0 0 1 2 3\n" + text.replace("line 1", "line 2"))
+    assert check.main([str(path)]) == 1
+    assert (
+        message.replace("line 1", "line 2").replace("line 2: a", "line 3: a")
+        in capsys.readouterr().out
+    )
+
+
+def test_check_an_outputs_folder(tmp_path, capsys):
+    """A toy outputs folder passes; the matches of one pair out of range is found, named."""
+    files = toy_scene.write_all(tmp_path)
+    assert check.main([str(tmp_path)]) == 0, capsys.readouterr().out
+    db = toy_scene.db_names(files["scene"])
+    key = io.names_to_pair(db[0], db[1])
+    replace(f"{key}/matches0", lambda m: np.where(m >= 0, m + 10_000, m).astype(np.int16))(
+        files["matches"]
+    )
+    assert check.main([str(tmp_path)]) == 1
+    out = capsys.readouterr().out
+    assert f"PROBLEM {files['matches']}: Pair '{key}'" in out and "points to keypoint" in out
+
+
+def write_rig_reference(files: dict) -> pycolmap.Reconstruction:
+    """The toy db images as 3 frames of a two-camera rig: odd images the reference camera, even
+    ones the second. On the toy arc, each even camera sits in the same place relative to the odd
+    one before it, so one sensor_from_rig reproduces every toy pose (asserted)."""
+    scene, ref = files["scene"], files["reference"]
+    db = toy_scene.db_names(scene)
+    sensor_from_rig = scene.poses[db[1]] * scene.poses[db[0]].inverse()
+    rec = pycolmap.Reconstruction()
+    cameras = [toy_scene.camera(1), toy_scene.camera(2)]
+    for camera in cameras:
+        rec.add_camera(camera)
+    rig = pycolmap.Rig(rig_id=1)
+    rig.add_ref_sensor(cameras[0].sensor_id)
+    rig.add_sensor(cameras[1].sensor_id, sensor_from_rig)
+    rec.add_rig(rig)
+    for k, (left, right) in enumerate(zip(db[0::2], db[1::2], strict=True), 1):
+        frame = pycolmap.Frame(frame_id=k, rig_id=1)
+        frame.rig_from_world = scene.poses[left]
+        images = [
+            pycolmap.Image(name=name, camera_id=cam, image_id=2 * k - 2 + cam, frame_id=k)
+            for cam, name in ((1, left), (2, right))
+        ]
+        for image in images:
+            frame.add_data_id(image.data_id)
+        rec.add_frame(frame)
+        for image in images:
+            rec.add_image(image)
+    shutil.rmtree(ref)
+    ref.mkdir()
+    rec.write(ref)
+    rec = io.read_model(ref)
+    for image in rec.images.values():
+        np.testing.assert_allclose(
+            image.cam_from_world().matrix(), scene.poses[image.name].matrix(), atol=1e-9
+        )
+    return rec
+
+
+def test_reference_model_with_a_multi_camera_rig(tmp_path):
+    """Triangulation keeps the rig (its frames, the second camera's sensor_from_rig) and finds
+    the points the same images give as single cameras."""
+    single = toy_scene.write_triangulated(tmp_path / "single")["sfm"]
+    files = toy_scene.write_all(tmp_path / "rig")
+    write_rig_reference(files)
+    sfm = triangulation.main(tmp_path / "rig" / "sfm", files["reference"], files["images"],
+                             files["db_pairs"], files["features"], files["matches"])  # fmt: skip
+    model = io.read_model(sfm)
+    assert len(model.rigs) == 1 and model.rigs[1].num_sensors() == 2 and len(model.frames) == 3
+    assert model.num_points3D() >= 0.9 * io.read_model(single).num_points3D() > 0
