@@ -28,6 +28,7 @@ from .evaluation import parse_pose_line
 from .lock import lock_path
 
 MAX_LISTED = 5  # names listed in one message
+LEFTOVERS = (".tmp", ".old")  # what atomic_output / atomic_dir leave when killed
 
 
 @dataclass
@@ -260,22 +261,15 @@ def _held(lock: Path) -> bool:
 
 def check_folder(folder: Path, report: Report) -> None:
     """Every file of an outputs folder, and the features / matches / pairs / model links."""
-    entries = sorted(folder.iterdir())
-    kinds = {p: kind_of(p) for p in entries if not p.name.startswith(".") and p.suffix != ".lock"}
-    for path in entries:
+    kinds = {}
+    for path in sorted(folder.iterdir()):
         if path.suffix == ".lock":
             state = "a run is writing" if _held(path) else "left by a killed run, released"
             report.warn(path, f"lock file: {state}")
-        elif (
-            path.name.startswith(".")
-            and path.name.endswith(".tmp")
-            or path.suffix
-            in (
-                ".tmp",
-                ".old",
-            )
-        ):
+        elif path.suffix in LEFTOVERS:
             report.warn(path, "left by an interrupted write; ignored by the steps")
+        elif not path.name.startswith("."):
+            kinds[path] = kind_of(path)
     features = {
         p: check_features(p, report)
         for p, k in kinds.items()
@@ -297,8 +291,6 @@ def check_folder(folder: Path, report: Report) -> None:
             check_queries(path, report)
         elif kind == "model":
             check_model(path, report, _features_for(path, features))
-        elif kind == "folder" and path.suffix in (".tmp", ".old"):
-            pass
         elif kind == "folder":
             check_folder(path, report)
         elif path.suffix == ".json":

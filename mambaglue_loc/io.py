@@ -41,6 +41,10 @@ class CorruptFileError(OSError):
     """An HDF5 file that exists but cannot be opened (corrupt, truncated, not HDF5)."""
 
 
+class NoRoomError(OSError):
+    """A write refused before it starts: the disk or the file size limit cannot hold it."""
+
+
 # --------------------------------------------------------------------------------------------
 # Names and text lists
 
@@ -376,33 +380,46 @@ class H5Writer:
         need = nbytes + ROOM_MARGIN + nbytes // 8
         disk = os.statvfs(self.partial.parent)
         if disk.f_bavail * disk.f_frsize < need:
-            raise OSError(errno.ENOSPC, f"{need} bytes needed, the disk has less")
+            raise NoRoomError(errno.ENOSPC, f"{need} bytes needed, the disk has less")
         limit = resource.getrlimit(resource.RLIMIT_FSIZE)[0]
         size = self.partial.stat().st_size if self.partial.exists() else 0
         if limit != resource.RLIM_INFINITY and size + need > limit:
-            raise OSError(errno.EFBIG, f"{size + need} bytes exceed the file size limit {limit}")
+            raise NoRoomError(
+                errno.EFBIG, f"{size + need} bytes exceed the file size limit {limit}"
+            )
 
     @contextlib.contextmanager
     def _failing_write(self, what: str) -> Iterator[None]:
-        """A write that fails in the OS (disk full, file too large, I/O error) leaves the file
-        in an unknown state: drop the copy, keep the last complete output, and say so."""
+        """Stop on a write the disk cannot take without touching the output. Refused before
+        HDF5 wrote anything, the copy is intact: it is closed and kept for the next run to
+        resume. Failed inside HDF5 (an I/O error, a disk filled by another process), the copy
+        is in an unknown state and is deleted."""
         try:
             yield
         except (OSError, RuntimeError) as e:  # h5py raises RuntimeError for some failed writes
-            self._abort()
+            kept = isinstance(e, NoRoomError) and self.fd.id.valid and self._writing
+            self._abort(keep_partial=kept)
             reason = getattr(e, "strerror", None) or e
             raise OSError(
                 getattr(e, "errno", None) or errno.EIO,
                 f"Writing {what} to {self.path} failed ({reason}); the disk may be full or the "
-                f"file too large. The last complete {self.path.name} is kept as it was, "
-                "without this run's new items",
+                f"file too large. The last complete {self.path.name} is kept as it was; "
+                + (
+                    f"the items written so far are in {self.partial.name}, which a rerun "
+                    "resumes from once there is room"
+                    if kept
+                    else "this run's new items are lost"
+                ),
             ) from e
 
-    def _abort(self) -> None:
-        """Close without publishing: the copy is deleted and the output left as it was."""
-        with contextlib.suppress(Exception):
+    def _abort(self, keep_partial: bool = False) -> None:
+        """Close without publishing: the output is left as it was, the copy kept or deleted."""
+        try:
             self.fd.close()
-        self.partial.unlink(missing_ok=True)
+        except Exception:
+            keep_partial = False
+        if not keep_partial:
+            self.partial.unlink(missing_ok=True)
         self._lock.close()
 
     def close(self) -> None:

@@ -8,7 +8,6 @@ import time
 from pathlib import Path
 
 import cv2
-import h5py
 import numpy as np
 import pytest
 from crash_outputs import h5_content
@@ -33,7 +32,7 @@ with io.H5Writer(sys.argv[1]) as w:
 """
 
 
-def hold_writer(path: Path, seconds: float = 600) -> subprocess.Popen:
+def hold_writer(path: Path, seconds: float = 120) -> subprocess.Popen:
     """A process with an H5Writer open on `path` (as a running step has), for `seconds`."""
     proc = subprocess.Popen(
         [sys.executable, "-c", HOLDING_WRITER, str(path), str(seconds)],
@@ -78,9 +77,11 @@ def test_second_matcher_on_the_same_file_stops_naming_the_lock_and_pid(tmp_path)
         images.mkdir()
         cv2.imwrite(str(images / "a.png"), np.zeros((8, 8), np.uint8))
         holder2 = hold_writer(tmp_path / "feats2.h5")
-        with pytest.raises(LockedError, match=f"process {holder2.pid}"):
-            extract_features("sift", images, feature_path=tmp_path / "feats2.h5")
-        kill(holder2)
+        try:
+            with pytest.raises(LockedError, match=f"process {holder2.pid}"):
+                extract_features("sift", images, feature_path=tmp_path / "feats2.h5")
+        finally:
+            kill(holder2)
     finally:
         kill(holder)
     # SIGKILLed: the OS released the lock, its stale file does not block the next writer.
@@ -154,11 +155,18 @@ def test_full_disk_keeps_the_last_complete_output(tmp_path, kind):
     )  # fmt: skip
     assert proc.returncode == 3, proc.stderr[-2000:]  # a clean error, no crash
     assert str(path) in proc.stdout and "too large" in proc.stdout
-    if kind == "h5":
-        assert "db/" in proc.stdout  # names the item too
-        assert h5_content(path) == before
-        with h5py.File(path, "r") as f:
-            assert list(f["db"]) == ["first.jpg"]
-    else:
+    if kind == "text":
         assert path.read_text() == before
-    assert sorted(p.name for p in tmp_path.iterdir()) == [path.name]  # no .partial, no .tmp
+        assert sorted(p.name for p in tmp_path.iterdir()) == [path.name]  # no temporary file
+        return
+    assert "'db/" in proc.stdout and "feats.h5.partial, which a rerun resumes" in proc.stdout
+    assert h5_content(path) == before  # the output untouched
+    partial = tmp_path / "feats.h5.partial"  # closed cleanly before HDF5 hit the limit
+    assert h5_content(partial)  # every dataset reads
+    done = io.list_images(partial)
+    assert "db/first.jpg" in done and 3 <= len(done) < 10
+    with io.H5Writer(path) as writer:  # room again: the rerun resumes from it
+        assert all(name in writer for name in done)
+        writer.write("db/last.jpg", {"keypoints": np.zeros((1, 2), np.float32)})
+    assert sorted(io.list_images(path)) == sorted([*done, "db/last.jpg"])
+    assert sorted(p.name for p in tmp_path.iterdir()) == [path.name]
