@@ -216,7 +216,10 @@ def read_model(path: str | Path, what: str = "COLMAP model"):
     try:
         return pycolmap.Reconstruction(str(path))
     except Exception as e:  # pycolmap raises bare RuntimeErrors and ValueErrors of its own
-        raise ValueError(f"Cannot read the {what} in {path}: {e}") from e
+        raise ValueError(
+            f"Cannot read the {what} in {path} (pycolmap said: {e}); a truncated file, or an "
+            "image whose camera, frame (its pose) or rig is missing, cause this"
+        ) from e
 
 
 def load_torch_file(

@@ -273,7 +273,7 @@ def test_reference_image_without_pose(tmp_path):
     io.read_model(files["reference"]).write_text(text)
     frames = (text / "frames.txt").read_text().splitlines()
     (text / "frames.txt").write_text("\n".join(frames[:-1]) + "\n")  # the last frame's pose gone
-    with pytest.raises(ValueError, match="reference_txt"):
+    with pytest.raises(ValueError, match="reference model in .*reference_txt.*frame"):
         triangulation.main(tmp_path / "sfm", text, files["images"], files["db_pairs"],
                            files["features"], files["matches"])  # fmt: skip
 
