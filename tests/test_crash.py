@@ -1,16 +1,18 @@
 """Crash anywhere, rerun, same result: the Aachen pipeline SIGKILLed at random moments.
 
 The pipeline runs in a subprocess (its own process group) on the tiny scene; each try picks a
-step (round-robin) and a seeded moment inside it, from the step's duration in an uninterrupted
-run, and SIGKILLs the whole group then. Many tries in a row work on the same outputs folder.
-After every kill, every file a rerun reads must pass `mambaglue_loc.check` (an unreadable
-`.partial` is allowed: the next writer discards it); after a final uninterrupted run, every
-output equals the uninterrupted run's. MAMBAGLUE_CRASH_KILLS=N sets the number of kills (CI: 8),
-MAMBAGLUE_CRASH_SEED the seed; the long mode prints where the kills landed.
+step and a seeded moment inside it, from the step's duration in an uninterrupted run, and
+SIGKILLs the whole group then. A round is one try per step in a row on the same outputs
+folder, each resuming what the previous left, then a final run. After every kill, every file a
+rerun reads must pass `mambaglue_loc.check` (an unreadable `.partial` is allowed: the next
+writer discards it); after the final run, every output equals the uninterrupted run's.
+MAMBAGLUE_CRASH_KILLS=N sets the number of kills (CI: 8, one round; N / 8 rounds),
+MAMBAGLUE_CRASH_SEED the seed; with `-s` it prints where the kills landed.
 """
 
 import os
 import re
+import shutil
 import signal
 import subprocess
 import sys
@@ -110,21 +112,25 @@ def assert_rerun_inputs_valid(outputs: Path, where: str) -> None:
 
 
 def test_killed_again_and_again_then_the_same_outputs(reference, tmp_path):
+    """Rounds of one kill per step, in order, on one outputs folder (each try resumes what the
+    previous left and is killed in the next step's work), then a final run, compared."""
     dataset, durations, expected = reference
-    outputs = tmp_path / "outputs"
     rng = np.random.default_rng(SEED)
     landed: Counter = Counter()
     start = time.monotonic()
-    for k in range(KILLS):
-        step = STEPS[k % len(STEPS)]
-        where = Pipeline(dataset, outputs).kill_in(step, rng.uniform(0, 1.2), durations)
-        landed[where] += 1
-        assert_rerun_inputs_valid(outputs, where)
-    Pipeline(dataset, outputs).finish()
-    got = outputs_content(outputs)
-    assert sorted(got) == sorted(expected)
-    for name in expected:
-        assert got[name] == expected[name], f"{name} differs from the uninterrupted run's"
-    assert not list(outputs.glob("*.partial")) and not list(outputs.glob("*.lock"))
-    print(f"\n{KILLS} kills in {time.monotonic() - start:.0f} s, landed in: {dict(landed)}")
+    for round_ in range(-(-KILLS // len(STEPS))):
+        outputs = tmp_path / f"outputs-{round_}"
+        for step in STEPS[: KILLS - round_ * len(STEPS)]:
+            where = Pipeline(dataset, outputs).kill_in(step, rng.uniform(0, 1.2), durations)
+            landed[where] += 1
+            assert_rerun_inputs_valid(outputs, where)
+        Pipeline(dataset, outputs).finish()
+        got = outputs_content(outputs)
+        assert sorted(got) == sorted(expected)
+        for name in expected:
+            assert got[name] == expected[name], f"{name} differs from the uninterrupted run's"
+        assert not list(outputs.glob("*.partial")) and not list(tmp_path.glob("**/*.lock"))
+        shutil.rmtree(outputs)
+        print(f"round {round_}: {sum(landed.values())} kills in {time.monotonic() - start:.0f} s,"
+              f" landed in {dict(landed)}", flush=True)  # fmt: skip
     assert sum(n for w, n in landed.items() if w != "finished") >= KILLS // 2
