@@ -153,7 +153,7 @@ def check_matches(
                 )
             except (ValueError, OSError) as e:
                 report.problem(path, str(e))
-        if pairs is not None:
+        if pairs is not None and not partial:  # a .partial holds what was done so far
             missing = [p for p in pairs if p[0] != p[1] and not io.has_pair(fd, *p)]
             if missing:
                 report.problem(
