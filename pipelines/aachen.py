@@ -30,7 +30,8 @@ from mambaglue_loc import (
 )
 from mambaglue_loc.extraction import confs as extractor_confs
 from mambaglue_loc.extraction import extract_features
-from mambaglue_loc.io import parse_pairs, parse_queries_with_intrinsics
+from mambaglue_loc.io import parse_pairs, parse_queries_with_intrinsics, read_model
+from mambaglue_loc.lock import locked
 from mambaglue_loc.matching import confs as matcher_confs
 from mambaglue_loc.matching import match_features
 from mambaglue_loc.presets import load_preset, merge
@@ -68,6 +69,18 @@ def find_reference_model(dataset: Path) -> Path:
 
 
 def run(
+    matcher: str, dataset: Path | None = None, outputs: Path | None = None, **options: Any
+) -> dict[str, Any]:
+    """Run the whole flow (`_run`: its options and what it returns) holding the lock of the
+    outputs folder: a second run on the same folder stops at once, naming the running one."""
+    conf = merge(load_preset("pipelines", "aachen"), options.get("conf"))
+    outputs = Path(outputs if outputs is not None else conf["outputs"])
+    outputs.mkdir(parents=True, exist_ok=True)
+    with locked(outputs):
+        return _run(matcher, dataset, outputs, **options)
+
+
+def _run(
     matcher: str,
     dataset: Path | None = None,
     outputs: Path | None = None,
@@ -141,7 +154,9 @@ def _run_steps(
     results = outputs / f"Aachen_{tag}_vlad{conf['num_loc']}.txt"
 
     with timed("features", timings):
-        db_names = sorted(im.name for im in pycolmap.Reconstruction(reference).images.values())
+        db_names = sorted(
+            im.name for im in read_model(reference, "reference model").images.values()
+        )
         extract_features(
             conf["extractor"],
             images,
