@@ -62,6 +62,17 @@ confs = {
         "query_max_angle": 6.0,
     },
     "hard-night": {"night_level": 1.5},
+    # scale tests (issue 37): 420 images on a plaza twice as wide, database views ~1 m apart
+    "large": {
+        "num_db": 320,
+        "num_day": 50,
+        "num_night": 50,
+        "plaza_size": (60.0, 48.0),
+        "buildings_per_side": (4, 7),
+        "num_pillars": 8,
+        "num_kiosks": 5,
+        "num_lamps": 16,
+    },
 }
 KINDS = {"db": ("db", "db"), "day": ("query/day", "day"), "night": ("query/night", "night")}
 QUERY_LISTS = {
