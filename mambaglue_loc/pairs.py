@@ -155,28 +155,19 @@ def pairs_from_covisibility(model: str | Path, output: str | Path, num_matched: 
 
 
 def kmeans(x: np.ndarray, k: int, seed: int = 0, iterations: int = 20) -> np.ndarray:
-    """k-means++ seeded Lloyd iterations on the rows of `x`; returns k x D float32 centres."""
-    rng = np.random.default_rng(seed)
-    x = np.asarray(x, np.float32)
+    """k-means++ seeded Lloyd iterations on the rows of `x` (OpenCV's `cv2.kmeans`, seeded, so
+    deterministic); returns k x D float32 centres. Why OpenCV: on the default scene's 50,000
+    sampled descriptors it took 10.7 s against 46.0 s for the numpy version it replaced (2 busy
+    cores), with the same inertia (0.2102 vs 0.2105) and retrieval (docs/throughput.md)."""
+    import cv2
+
+    x = np.ascontiguousarray(x, np.float32)
     if len(x) < k:
         raise ValueError(f"{len(x)} training descriptors are too few for {k} VLAD words")
-    sq = (x * x).sum(1)
-    centres = [x[rng.integers(len(x))]]
-    closest = np.maximum(sq - 2 * x @ centres[0] + centres[0] @ centres[0], 0)
-    for _ in range(1, k):
-        weights = closest.astype(np.float64)
-        total = weights.sum()
-        centre = x[rng.choice(len(x), p=weights / total) if total > 0 else rng.integers(len(x))]
-        centres.append(centre)
-        closest = np.minimum(closest, np.maximum(sq - 2 * x @ centre + centre @ centre, 0))
-    c = np.stack(centres)
-    for _ in range(iterations):
-        one_hot = _one_hot(_assign(x, c), k)
-        counts = one_hot.sum(0)
-        means = (one_hot.T @ x) / np.maximum(counts, 1)[:, None]
-        # An empty word restarts at a random descriptor.
-        c = np.where(counts[:, None] == 0, x[rng.integers(len(x), size=k)], means)
-    return c.astype(np.float32)
+    cv2.setRNGSeed(seed)
+    criteria = (cv2.TERM_CRITERIA_MAX_ITER, iterations, 0.0)
+    _, _, centres = cv2.kmeans(x, k, None, criteria, 1, cv2.KMEANS_PP_CENTERS)
+    return centres.astype(np.float32)
 
 
 def _assign(x: np.ndarray, c: np.ndarray) -> np.ndarray:

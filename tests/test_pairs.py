@@ -133,6 +133,20 @@ def test_vlad_and_kmeans():
         kmeans(x[:3], 4)
 
 
+def test_kmeans_finds_separated_clusters():
+    rng = np.random.default_rng(0)
+    truth = rng.normal(scale=10, size=(5, 16)).astype(np.float32)
+    x = (truth[rng.integers(0, 5, 2000)] + rng.normal(scale=0.1, size=(2000, 16))).astype(
+        np.float32
+    )
+    c = kmeans(x, 5, seed=0)
+    assert c.shape == (5, 16) and c.dtype == np.float32
+    # every true centre has one found centre within a few noise widths, each used once
+    nearest = np.linalg.norm(truth[:, None] - c[None], axis=2).argmin(1)
+    assert sorted(nearest) == list(range(5))
+    assert np.abs(c[nearest] - truth).max() < 0.1
+
+
 def test_cli(tmp_path, scene_features):
     path = main(
         ["exhaustive", "--output", str(tmp_path / "p.txt"), "--features", str(scene_features)]
