@@ -19,7 +19,7 @@ from pathlib import Path
 import numpy as np
 from tqdm import tqdm
 
-from . import io
+from . import io, memory
 from .matchers import get_matcher
 from .presets import load_presets, resolve
 
@@ -155,6 +155,7 @@ def match_features(
 
     pair_list = io.parse_pairs(pairs) if isinstance(pairs, (str, Path)) else list(pairs)
     pair_list = dedupe_pairs([(str(a), str(b)) for a, b in pair_list])
+    memory.bound_heap()  # flat peak memory over any number of pairs (see memory.py)
 
     model_conf = dict(conf["model"])
     matcher_cls = get_matcher(model_conf.pop("name"))
