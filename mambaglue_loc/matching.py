@@ -19,7 +19,7 @@ from pathlib import Path
 
 import numpy as np
 
-from . import distributed, io
+from . import distributed, io, memory
 from .matchers import get_matcher
 from .presets import load_presets, resolve
 
@@ -161,6 +161,7 @@ def match_features(
 
     pair_list = io.parse_pairs(pairs) if isinstance(pairs, (str, Path)) else list(pairs)
     pair_list = dedupe_pairs([(str(a), str(b)) for a, b in pair_list])
+    memory.bound_heap()  # flat peak memory over any number of pairs (see memory.py)
 
     get_matcher(conf["model"]["name"])  # an unknown matcher fails here, not in an actor
     source0 = _FeatureSource(features)
