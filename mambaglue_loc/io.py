@@ -115,6 +115,21 @@ def write_text_atomic(path: str | Path, text: str) -> Path:
     return Path(path)
 
 
+def write_block(path: str | Path, begin: str, end: str, body: str, title: str) -> Path:
+    """Put `body` between the marker lines `begin` and `end` of a markdown page (replacing what
+    was there; appended with its markers if absent; a new page starts with `title`), so a
+    generated report can rerun without touching the prose around it. Written atomically."""
+    path = Path(path)
+    text = path.read_text() if path.exists() else f"{title}\n"
+    block = f"{begin}\n{body.strip()}\n{end}"
+    if begin in text and end in text:
+        head, rest = text.split(begin, 1)
+        text = head + block + rest.split(end, 1)[1]
+    else:
+        text = text.rstrip("\n") + "\n\n" + block + "\n"
+    return write_text_atomic(path, text)
+
+
 @contextlib.contextmanager
 def atomic_output(path: str | Path) -> Iterator[Path]:
     """Yield a temporary path next to `path`; moved onto `path` only if the block succeeds."""

@@ -33,7 +33,7 @@ import torch
 from tqdm import tqdm
 
 from ..extractors import SIFT
-from ..io import atomic_output, write_text_atomic
+from ..io import atomic_output, write_block
 from ..models.mambaglue import FEATURES, PRESETS, WEIGHTS_DIR, MambaGlue
 from ..precision import autocast, cpu_has_bf16
 from ..presets import load_preset
@@ -440,14 +440,7 @@ def write_section(path: Path, device: str, body: str) -> Path:
     """Put `body` between the device's markers of `path` (replacing what was there), or append
     it with markers; the file is written atomically."""
     begin, end = (MARKER.format(device=device, edge=edge) for edge in ("begin", "end"))
-    text = path.read_text() if path.exists() else "# Latency\n"
-    block = f"{begin}\n{body.strip()}\n{end}"
-    if begin in text and end in text:
-        head, rest = text.split(begin, 1)
-        text = head + block + rest.split(end, 1)[1]
-    else:
-        text = text.rstrip("\n") + "\n\n" + block + "\n"
-    return write_text_atomic(path, text)
+    return write_block(path, begin, end, body, "# Latency")
 
 
 def plot(result: dict, path: Path) -> Path:
