@@ -8,6 +8,11 @@ random pairs with NN-ratio the main arena held 3.1 GB of which 89 MB were in use
 peak RSS 3.4 GB; with the threshold fixed at 256 KiB the arena stayed at 112 MB, peak 0.44 GB.
 Setting M_MMAP_THRESHOLD explicitly turns the dynamic adjustment off (mallopt(3)), so large
 blocks are always mapped and unmapped on free, whatever thread allocates them.
+Why 4 MiB, not lower: a mapping costs page faults each time it is touched afresh. MambaGlue at
+2048 keypoints (1 thread, 5 pairs, CPU time) took 992/889 ms per pair at 256 KiB (98k faults a
+pair) against 779/765 ms with glibc's defaults and 765/809 ms at 4 MiB (31k faults): 4 MiB maps
+the big blocks (NN's 16 MiB distance matrices, attention scores) and leaves the 1-2 MiB
+activations to the heap, which reuses them.
 """
 
 from __future__ import annotations
@@ -19,7 +24,7 @@ import logging
 logger = logging.getLogger(__name__)
 
 M_MMAP_THRESHOLD = -3  # from <malloc.h>
-MMAP_THRESHOLD = 256 * 1024  # bytes: blocks this large or larger get their own mapping
+MMAP_THRESHOLD = 4 * 1024 * 1024  # bytes: blocks this large or larger get their own mapping
 
 _done = False
 

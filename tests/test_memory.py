@@ -23,7 +23,7 @@ if sys.argv[1] == "bound":
 block = np.ones(16 << 20, np.uint8)
 del block  # glibc now raises its mmap threshold to 16 MiB, unless it was fixed
 before = libc.mallinfo2().hblkhd
-block = np.ones(4 << 20, np.uint8)
+block = np.ones(8 << 20, np.uint8)
 print((libc.mallinfo2().hblkhd - before) >> 20)
 """
 
@@ -37,5 +37,5 @@ def mapped_mib(mode: str) -> int:
 
 @pytest.mark.skipif(not sys.platform.startswith("linux"), reason="glibc's malloc only")
 def test_large_blocks_stay_mapped_after_bound_heap():
-    assert mapped_mib("default") == 0  # the 4 MiB block came from the heap
-    assert mapped_mib("bound") == 4  # its own mapping: unmapped, returned, when freed
+    assert mapped_mib("default") == 0  # the 8 MiB block came from the heap
+    assert mapped_mib("bound") == 8  # its own mapping: unmapped, returned, when freed

@@ -48,3 +48,8 @@ def test_quick_run_table_and_resume(tmp_path, monkeypatch):
     monkeypatch.setattr(throughput, "run_worker", no_worker)
     again = throughput.main(argv)
     assert json.dumps(again["sections"]) == json.dumps(sections)
+
+    # --report-only measures nothing: the variant never measured is left out, not run
+    partial = throughput.main([*argv, "--report-only", "--matchers", "mambaglue", "nn-ratio"])
+    (row,) = partial["sections"]["pairs"]["rows"]
+    assert row["variant"] == "mambaglue (this)" and row["ratio"] is None

@@ -216,16 +216,21 @@ def run_worker(task: dict, checkout: Path, threads: int, timeout: float | None =
 
 
 class Results:
-    """Finished measurements in `workdir/results.json`, saved after each one (resumable)."""
+    """Finished measurements in `workdir/results.json`, saved after each one (resumable). With
+    `measure=False` nothing is measured: a missing result is None and its row is left out."""
 
-    def __init__(self, path: Path, fresh: bool = False):
+    def __init__(self, path: Path, fresh: bool = False, measure: bool = True):
         self.path = path
+        self.measure = measure
         self.data: dict[str, dict] = {}
         if path.exists() and not fresh:
             self.data = json.loads(path.read_text())
 
-    def get(self, key: str, measure) -> dict:
+    def get(self, key: str, measure) -> dict | None:
         if key not in self.data:
+            if not self.measure:
+                logger.info("Not measured yet, left out: %s", key)
+                return None
             self.data[key] = measure()
             io.write_text_atomic(self.path, json.dumps(self.data, indent=1))
         return self.data[key]
@@ -255,7 +260,7 @@ def interleaved(variants: dict[str, dict], repeats: int, results: Results, secti
             logger.info("%s: %s, repeat %d/%d", section, name, repeat + 1, repeats)
             got = results.get(key, lambda v=v: run_worker(v["task"], v["checkout"], v["threads"]))
             runs[name].append(got)
-    return runs
+    return {name: got for name, got in runs.items() if None not in got}
 
 
 def per_repeat_ratio(runs: list[dict], reference: list[dict], key: str = "seconds") -> float:
@@ -370,6 +375,8 @@ def section_memory(conf: dict, workdir: Path, results: Results, checkouts: dict)
                 key = f"memory|{label}|{cid}|{matcher}|{feats.name}|{pfile.name}|{conf['threads']}"
                 logger.info("memory: %s, %s, %d pairs", label, matcher, count)
                 got = results.get(key, lambda t=task, p=path: run_worker(t, p, conf["threads"]))
+                if got is None:
+                    continue
                 rows.append(
                     {
                         "checkout": label,
@@ -408,6 +415,8 @@ def section_pipeline(conf: dict, workdir: Path, results: Results, checkouts: dic
                 return run_worker(task, path, conf["threads"])
 
             got = results.get(f"pipeline|{cid}|{name}|{matcher}|{conf['threads']}", measure)
+            if got is None:
+                continue
             runs.append(
                 {
                     "scene": name,
@@ -471,7 +480,7 @@ def render(report: dict) -> str:
     lines += [f"- Checkouts: {', '.join(f'{k} = {v}' for k, v in report['checkouts'].items())}"]
     if report.get("note"):
         lines += [f"- Note: {report['note']}"]
-    s = report["sections"]
+    s = {k: v for k, v in report["sections"].items() if v.get("rows", v.get("runs", 1))}
     if "pairs" in s:
         p = s["pairs"]
         lines += [
@@ -558,12 +567,13 @@ def run_benchmark(
     command: str,
     baseline: Path | None = None,
     fresh: bool = False,
+    measure: bool = True,
     note: str | None = None,
 ) -> dict:
     """Measure the chosen sections (reusing finished measurements), write `output`; the report."""
     conf = {**default_conf, **conf}
     workdir.mkdir(parents=True, exist_ok=True)
-    results = Results(workdir / "results.json", fresh)
+    results = Results(workdir / "results.json", fresh, measure)
     checkouts = {"this": (ROOT, checkout_id(ROOT))}
     if baseline is not None:
         if not (Path(baseline) / "mambaglue_loc" / "matching.py").exists():
@@ -603,6 +613,9 @@ def main(argv: list[str] | None = None) -> dict:
     parser.add_argument("--pipeline-matchers", nargs="+", default=default_conf["pipeline_matchers"])
     parser.add_argument("--quick", action="store_true", help="tiny scene, CI-size smoke test")
     parser.add_argument("--fresh", action="store_true", help="ignore finished measurements")
+    parser.add_argument(
+        "--report-only", action="store_true", help="measure nothing: report what is finished"
+    )
     parser.add_argument("--note", help="a line for the report, e.g. that the machine was shared")
     parser.add_argument("--workdir", type=Path, default=Path("outputs/throughput"))
     parser.add_argument("--output", type=Path, default=Path("docs/throughput.md"))
@@ -625,7 +638,14 @@ def main(argv: list[str] | None = None) -> dict:
         conf["sections"] = args.sections
     command = shlex.join(["python", "-m", "mambaglue_loc.benchmark.throughput", *argv])
     return run_benchmark(
-        conf, args.workdir, args.output, command, args.baseline, args.fresh, args.note
+        conf,
+        args.workdir,
+        args.output,
+        command,
+        args.baseline,
+        args.fresh,
+        not args.report_only,
+        args.note,
     )
 
 
