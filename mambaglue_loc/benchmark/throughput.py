@@ -485,7 +485,7 @@ def render(report: dict) -> str:
         p = s["pairs"]
         lines += [
             "",
-            "## Pairs per second of match_features",
+            "### Pairs per second of match_features",
             "",
             f"The `{p['scene']}` scene's query pairs ({p['rows'][0]['pairs']} pairs), "
             f"{p['threads']} threads, {p['repeats']} interleaved repeats; ratio = median "
@@ -498,7 +498,7 @@ def render(report: dict) -> str:
         lines += [rate_line(r, with_cpu=True) + f" {r['reference']} |" for r in p["rows"]]
     if "ray" in s:
         r = s["ray"]
-        lines += ["", "## One process vs Ray workers", ""]
+        lines += ["", "### One process vs Ray workers", ""]
         if "skipped" in r:
             lines.append(f"Skipped: {r['skipped']}.")
         else:
@@ -514,14 +514,14 @@ def render(report: dict) -> str:
         m = s["memory"]
         lines += [
             "",
-            "## Peak memory of match_features",
+            "### Peak memory of match_features",
             "",
             f"Random distinct pairs of {m['images']} images of the `{m['scene']}` scene, "
             f"one process each, {m['threads']} threads; peak RSS of the whole process "
             "(`ru_maxrss`, what `/usr/bin/time -v` reports), RSS after imports before "
             "the call, and the peak relative to the fewest-pairs row.",
             "",
-            "| checkout | matcher | keypoints | pairs | peak RSS (MB) | RSS before (MB) | "
+            "| checkout | matcher | keypoints | pairs | peak RSS (MiB) | RSS before (MiB) | "
             "vs fewest pairs | s |",
             "|---|---|---|---|---|---|---|---|",
         ]
@@ -537,7 +537,7 @@ def render(report: dict) -> str:
         head = [f"{r['scene']} ({r['db']} db + {r['queries']} q), {r['matcher']}" for r in runs]
         lines += [
             "",
-            "## Pipeline wall time by step (s)",
+            "### Pipeline wall time by step (s)",
             "",
             f"`pipelines.aachen.run` from empty outputs, {s['pipeline']['threads']} threads.",
             "",
