@@ -4,8 +4,9 @@ Why (issue 41, measured; docs/throughput.md): glibc raises its mmap threshold ea
 block it had mmapped is freed (the "dynamic mmap threshold", up to 32 MiB). After the first
 2048 x 2048 distance matrix (16 MiB) is freed, every later temporary of that size comes from
 the main heap instead of its own mapping, and that heap fragments and never shrinks: on 300
-random pairs with NN-ratio the main arena held 3.1 GB of which 89 MB were in use (mallinfo2),
-peak RSS 3.4 GB; with the threshold fixed at 256 KiB the arena stayed at 112 MB, peak 0.44 GB.
+random pairs with NN-ratio the main arena held 3148 MiB of which 89 MiB were in use
+(mallinfo2), peak RSS 3414 MiB; with the threshold fixed at 256 KiB the arena stayed at 112 MiB,
+peak 444 MiB.
 Setting M_MMAP_THRESHOLD explicitly turns the dynamic adjustment off (mallopt(3)), so large
 blocks are always mapped and unmapped on free, whatever thread allocates them.
 Why 4 MiB, not lower: a mapping costs page faults each time it is touched afresh. MambaGlue at
