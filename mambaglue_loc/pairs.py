@@ -254,14 +254,17 @@ def pairs_from_retrieval(
     """For each query, the `num_matched` most similar database images by VLAD.
 
     Queries come from `query_list` or `features` (filtered by `query_prefix`); the database
-    from `db_list`, `db_model`, or `db_features` (default `features`) filtered by `db_prefix`,
-    minus the queries. The vocabulary is fitted on the database descriptors.
+    from `db_list`, else `db_model` or `db_features` (default `features`) filtered by
+    `db_prefix`, minus the queries. A query is never paired with itself, so `query_list` =
+    `db_list` gives the retrieval pairs of a set of images among themselves (SfM). The
+    vocabulary is fitted on the database descriptors.
     """
     db_features = Path(db_features) if db_features is not None else Path(features)
     queries = _names_of(query_list, features, query_prefix)
     db = _names_of(db_list, db_features, db_prefix, db_model)
     query_set = set(queries)
-    db = [n for n in db if n not in query_set] if db_features == Path(features) else db
+    if db_features == Path(features) and db_list is None:  # an explicit list is taken as given
+        db = [n for n in db if n not in query_set]
     if not queries:
         raise ValueError(f"No query images found in {features} (prefix {query_prefix!r})")
     if not db:

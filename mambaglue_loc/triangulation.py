@@ -216,11 +216,21 @@ def import_matches(
 
 
 def verify_with_colmap(
-    database_path: Path, pairs_path: Path, max_error: float = 4.0, *, verbose: bool = False
+    database_path: Path,
+    pairs_path: Path,
+    max_error: float = 4.0,
+    *,
+    random_seed: int = 0,
+    verbose: bool = False,
 ) -> None:
-    """Geometric verification by pycolmap's RANSAC (E/F/H) on the pairs of `pairs_path`."""
+    """Geometric verification by pycolmap's RANSAC (E/F/H) on the pairs of `pairs_path`.
+
+    The RANSAC is seeded (COLMAP's default, -1, draws a new seed each run), so the verified
+    matches, and the model built on them, are the same in every run.
+    """
     options = pycolmap.TwoViewGeometryOptions()
     options.ransac.max_error = max_error
+    options.ransac.random_seed = random_seed
     with pycolmap.Database.open(database_path) as db:
         image_ids = {image.name: image.image_id for image in db.read_all_images()}
     _unique_pairs(parse_pairs(pairs_path), image_ids, pairs_path)  # fail early on bad names
@@ -234,7 +244,12 @@ def _mapper_options(
     mapper = pycolmap.IncrementalPipelineOptions()
     # With known poses, two-view tracks are trusted: many db points are seen by two images only.
     mapper.triangulation.ignore_two_view_tracks = not known_poses
-    mapper.random_seed = mapper.mapper.random_seed = mapper.triangulation.random_seed = 0
+    options = dict(options or {})
+    # One seed for every RANSAC of the mapper (COLMAP >= 3.13 hands `random_seed` down).
+    seed = options.pop("random_seed", 0)
+    mapper.random_seed = mapper.mapper.random_seed = mapper.triangulation.random_seed = seed
+    if "num_threads" in options:
+        mapper.mapper.num_threads = options["num_threads"]
     if options:
         mapper.mergedict(options)
     return mapper
@@ -375,9 +390,50 @@ def reconstruct(
     if not image_list:
         raise ValueError(f"No images to reconstruct (pairs file {pairs} is empty).")
 
+    if not hasattr(pycolmap.CameraMode, camera_mode):
+        raise ValueError(
+            f"Unknown camera mode {camera_mode!r}: AUTO, SINGLE, PER_FOLDER, PER_IMAGE"
+        )
+    options = _mapper_options(mapper_options, known_poses=False)
+
     tmp_dir = sfm_dir.with_name(sfm_dir.name + ".tmp")
     shutil.rmtree(tmp_dir, ignore_errors=True)
     (tmp_dir / "models").mkdir(parents=True)
+    try:
+        largest = _map_from_scratch(
+            tmp_dir,
+            image_dir,
+            image_list,
+            pairs,
+            features,
+            matches,
+            camera_mode,
+            conf,
+            options,
+            verbose,
+        )
+    except BaseException:
+        shutil.rmtree(tmp_dir, ignore_errors=True)  # no half model left behind
+        raise
+    shutil.rmtree(tmp_dir / "models")
+    largest.write(tmp_dir)
+    _replace_dir(tmp_dir, sfm_dir)
+    return sfm_dir
+
+
+def _map_from_scratch(
+    tmp_dir: Path,
+    image_dir: Path,
+    image_list: list[str],
+    pairs: Path,
+    features: Path,
+    matches: Path,
+    camera_mode: str,
+    conf: dict[str, Any],
+    options: pycolmap.IncrementalPipelineOptions,
+    verbose: bool,
+) -> pycolmap.Reconstruction:
+    """Database, verification and incremental mapping in `tmp_dir`; the largest model."""
     database = tmp_dir / "database.db"
     pycolmap.Database.open(database).close()  # import_images needs an existing database
     pycolmap.import_images(
@@ -391,25 +447,37 @@ def reconstruct(
     import_matches(
         image_ids, database, Path(pairs), Path(matches), min_match_score=conf["min_match_score"]
     )
-    verify_with_colmap(database, Path(pairs), conf["max_error"], verbose=verbose)
-
-    logger.info("Running incremental mapping on %d images.", len(image_ids))
-    with colmap_logging(verbose):
-        models = pycolmap.incremental_mapping(
-            database,
-            image_dir,
-            tmp_dir / "models",
-            options=_mapper_options(mapper_options, known_poses=False),
+    verify_with_colmap(
+        database, Path(pairs), conf["max_error"], random_seed=options.random_seed, verbose=verbose
+    )
+    with pycolmap.Database.open(database) as db:
+        num_verified, num_matched = db.num_verified_image_pairs(), db.num_matched_image_pairs()
+        num_inliers = db.num_inlier_matches()
+    if num_verified == 0:
+        raise RuntimeError(
+            f"No pair of the {len(image_ids)} images of {pairs} passed the geometric "
+            f"verification (0 of {num_matched} pairs): do the photos show the same place, "
+            "from nearby viewpoints?"
         )
+
+    logger.info(
+        "Running incremental mapping on %d images (%d verified pairs, seed %d).",
+        len(image_ids),
+        num_verified,
+        options.random_seed,
+    )
+    with colmap_logging(verbose):
+        models = pycolmap.incremental_mapping(database, image_dir, tmp_dir / "models", options)
     if not models:
-        raise RuntimeError(f"Incremental mapping found no model for the images of {pairs}.")
+        raise RuntimeError(
+            f"Incremental mapping found no model for the {len(image_ids)} images of {pairs} "
+            f"({num_verified} verified pairs, {num_inliers} inlier matches in all; a first "
+            f"pair needs {options.mapper.init_min_num_inliers}): do the photos overlap?"
+        )
     largest = max(models.values(), key=lambda m: m.num_reg_images())
     logger.info("Largest of %d models:", len(models))
     _log_model(largest)
-    shutil.rmtree(tmp_dir / "models")
-    largest.write(tmp_dir)
-    _replace_dir(tmp_dir, sfm_dir)
-    return sfm_dir
+    return largest
 
 
 def import_into_database(
