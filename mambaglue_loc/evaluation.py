@@ -77,6 +77,27 @@ def condition_of(name: str) -> str:
     return parts[-2] if len(parts) > 1 else ""
 
 
+def query_errors(results: Path, ground_truth: Path) -> dict[str, tuple[float, float]]:
+    """(position m, rotation deg) of every ground-truth query, by its full name; infinite for
+    a query missing from the results. Results match by full name or basename (Aachen's)."""
+    estimates = read_poses(results)
+    truth = read_poses(ground_truth)
+    by_basename = {name.split("/")[-1]: name for name in truth}
+    if len(by_basename) != len(truth):
+        raise ValueError(f"Ground-truth basenames are not unique in {ground_truth}")
+    unknown = [n for n in estimates if n not in truth and n not in by_basename]
+    if unknown:
+        logger.warning("Results for images without ground truth, ignored: %s", unknown[:5])
+    estimates = {by_basename.get(n, n): pose for n, pose in estimates.items() if n not in unknown}
+    missing = len(truth) - len(estimates)
+    if missing:
+        logger.warning("%d of %d queries are missing from %s.", missing, len(truth), results)
+    return {
+        name: pose_errors(estimates[name], gt_pose) if name in estimates else (np.inf, np.inf)
+        for name, gt_pose in truth.items()
+    }
+
+
 def evaluate(
     results: Path,
     ground_truth: Path,
@@ -90,23 +111,9 @@ def evaluate(
     full name; a result for an image without ground truth is ignored with a warning.
     """
     results = Path(results)
-    estimates = read_poses(results)
-    truth = read_poses(ground_truth)
-    by_basename = {name.split("/")[-1]: name for name in truth}
-    if len(by_basename) != len(truth):
-        raise ValueError(f"Ground-truth basenames are not unique in {ground_truth}")
-    unknown = [n for n in estimates if n not in truth and n not in by_basename]
-    if unknown:
-        logger.warning("Results for images without ground truth, ignored: %s", unknown[:5])
-    estimates = {by_basename.get(n, n): pose for n, pose in estimates.items() if n not in unknown}
-
     errors: dict[str, list[tuple[float, float]]] = {}
-    for name, gt_pose in truth.items():
-        error = pose_errors(estimates[name], gt_pose) if name in estimates else (np.inf, np.inf)
+    for name, error in query_errors(results, ground_truth).items():
         errors.setdefault(condition_of(name), []).append(error)
-    missing = len(truth) - len(estimates)
-    if missing:
-        logger.warning("%d of %d queries are missing from %s.", missing, len(truth), results)
 
     recall: dict[str, list[float]] = {}
     for condition in CONDITIONS:

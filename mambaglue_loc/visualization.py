@@ -30,18 +30,30 @@ def read_image(image_dir: Path, name: str) -> np.ndarray:
     return cv2.cvtColor(image, cv2.COLOR_BGR2RGB)
 
 
-def plot_matches(
+def _fit(image: np.ndarray, kpts: np.ndarray, max_size: int | None):
+    """Scale an image down so that its longer side is at most `max_size`, and its keypoints."""
+    scale = 1.0 if not max_size else min(1.0, max_size / max(image.shape[:2]))
+    if scale == 1.0:
+        return image, kpts
+    size = (round(image.shape[1] * scale), round(image.shape[0] * scale))
+    return cv2.resize(image, size, interpolation=cv2.INTER_AREA), (kpts + 0.5) * scale - 0.5
+
+
+def matches_figure(
     image0: np.ndarray,
     image1: np.ndarray,
     kpts0: np.ndarray,
     kpts1: np.ndarray,
-    output: Path,
     *,
     colors: np.ndarray | None = None,
     title: str = "",
     dpi: int = 100,
-) -> Path:
-    """Draw two images side by side with a line per correspondence (kpts0[i] <-> kpts1[i])."""
+    max_size: int | None = None,
+) -> Figure:
+    """Two images side by side with a line per correspondence (kpts0[i] <-> kpts1[i]), each
+    image scaled down to `max_size` pixels (longer side) when given."""
+    image0, kpts0 = _fit(image0, np.asarray(kpts0, float).reshape(-1, 2), max_size)
+    image1, kpts1 = _fit(image1, np.asarray(kpts1, float).reshape(-1, 2), max_size)
     gap = 10
     h = max(image0.shape[0], image1.shape[0])
     canvas = np.full((h, image0.shape[1] + gap + image1.shape[1], 3), 255, np.uint8)
@@ -60,43 +72,64 @@ def plot_matches(
     ax.scatter(kpts1[:, 0] + offset, kpts1[:, 1], c=colors, s=2)
     if title:
         ax.text(10, 25, title, color="w", fontsize=10, backgroundcolor=(0, 0, 0, 0.5))
+    return fig
+
+
+def save_figure(fig: Figure, output: Path) -> Path:
+    """Write a figure (format from the suffix) atomically."""
     output = Path(output)
     with atomic_output(output) as tmp:
-        fig.savefig(tmp, format="png", dpi=dpi)
+        fig.savefig(tmp, format=output.suffix.lstrip(".") or "png", dpi=fig.dpi)
     return output
+
+
+def pair_matches_figure(
+    image_dir: Path,
+    features: Path,
+    matches: Path,
+    name0: str,
+    name1: str,
+    *,
+    max_size: int | None = None,
+) -> Figure:
+    """All the matches of one pair, coloured by match score (red low, green high)."""
+    kpts0, kpts1 = read_keypoints(features, name0), read_keypoints(features, name1)
+    pair_matches, scores = read_matches(matches, name0, name1)
+    scores = np.clip(scores, 0, 1)[:, None]
+    colors = np.concatenate([1 - scores, scores, np.zeros_like(scores)], 1)
+    return matches_figure(
+        read_image(image_dir, name0),
+        read_image(image_dir, name1),
+        kpts0[pair_matches[:, 0]],
+        kpts1[pair_matches[:, 1]],
+        colors=colors,
+        title=f"{name0} - {name1}: {len(pair_matches)} matches",
+        max_size=max_size,
+    )
 
 
 def save_pair_matches(
     image_dir: Path, features: Path, matches: Path, name0: str, name1: str, output: Path
 ) -> Path:
-    """PNG of all the matches of one pair, coloured by match score (red low, green high)."""
-    kpts0, kpts1 = read_keypoints(features, name0), read_keypoints(features, name1)
-    pair_matches, scores = read_matches(matches, name0, name1)
-    scores = np.clip(scores, 0, 1)[:, None]
-    colors = np.concatenate([1 - scores, scores, np.zeros_like(scores)], 1)
-    return plot_matches(
-        read_image(image_dir, name0),
-        read_image(image_dir, name1),
-        kpts0[pair_matches[:, 0]],
-        kpts1[pair_matches[:, 1]],
-        output,
-        colors=colors,
-        title=f"{name0} - {name1}: {len(pair_matches)} matches",
-    )
+    """PNG of `pair_matches_figure`."""
+    return save_figure(pair_matches_figure(image_dir, features, matches, name0, name1), output)
 
 
-def save_query_inliers(
+def query_inliers_figure(
     image_dir: Path,
     features: Path,
     results: Path,
     reconstruction: Path | pycolmap.Reconstruction,
     query: str,
-    output: Path,
-) -> Path:
-    """PNG of a query next to the db image that sees most of its PnP correspondences.
+    *,
+    query_dir: Path | None = None,
+    max_size: int | None = None,
+) -> tuple[Figure, str]:
+    """A query next to the db image that sees most of its PnP correspondences, and its name.
 
     Lines join the query keypoint and the db observation of the same 3D point: green for
-    RANSAC inliers, red for outliers. Needs the log written next to the results file.
+    RANSAC inliers, red for outliers. Needs the log written next to the results file; the query
+    image is read from `query_dir` (default `image_dir`), `features` holds its keypoints.
     """
     if not isinstance(reconstruction, pycolmap.Reconstruction):
         reconstruction = pycolmap.Reconstruction(reconstruction)
@@ -121,15 +154,29 @@ def save_query_inliers(
     kpts_q = read_keypoints(features, query)[kp_idxs[idx]]
     colors = np.where(inliers[idx][:, None], [[0.1, 0.9, 0.1]], [[0.9, 0.1, 0.1]])
     db_name = reconstruction.images[best].name
-    return plot_matches(
-        read_image(image_dir, query),
+    fig = matches_figure(
+        read_image(query_dir if query_dir is not None else image_dir, query),
         read_image(image_dir, db_name),
         kpts_q,
         db_xy - 0.5,  # COLMAP -> hloc convention, as the query keypoints
-        output,
         colors=colors,
         title=f"{query}: {log['num_inliers']}/{log['num_correspondences']} inliers ({db_name})",
+        max_size=max_size,
     )
+    return fig, db_name
+
+
+def save_query_inliers(
+    image_dir: Path,
+    features: Path,
+    results: Path,
+    reconstruction: Path | pycolmap.Reconstruction,
+    query: str,
+    output: Path,
+) -> Path:
+    """PNG of `query_inliers_figure`."""
+    fig, _ = query_inliers_figure(image_dir, features, results, reconstruction, query)
+    return save_figure(fig, output)
 
 
 def export_ply(reconstruction: Path | pycolmap.Reconstruction, output: Path) -> Path:
