@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import argparse
 import contextlib
+import json
 import logging
 import time
 from pathlib import Path
@@ -23,7 +24,7 @@ import pycolmap
 from mambaglue_loc import evaluation, localization, pairs, triangulation, visualization
 from mambaglue_loc.extraction import confs as extractor_confs
 from mambaglue_loc.extraction import extract_features
-from mambaglue_loc.io import parse_pairs, parse_queries_with_intrinsics
+from mambaglue_loc.io import parse_pairs, parse_queries_with_intrinsics, write_text_atomic
 from mambaglue_loc.matching import confs as matcher_confs
 from mambaglue_loc.matching import match_features
 from mambaglue_loc.presets import load_preset, merge
@@ -45,6 +46,14 @@ def timed(step: str, timings: dict[str, float]):
     yield
     timings[step] = time.perf_counter() - start
     logger.info("== %s done in %.1f s", step, timings[step])
+
+
+def record_timings(path: Path, pipeline: str, run: str, timings: dict[str, float]) -> Path:
+    """Append one run's step timings to `path` (the last 20 runs are kept), for the report."""
+    runs = json.loads(path.read_text())["runs"] if path.exists() else []
+    finished = time.strftime("%Y-%m-%d %H:%M:%S")
+    runs.append({"pipeline": pipeline, "run": run, "finished": finished, "steps": timings})
+    return write_text_atomic(path, json.dumps({"runs": runs[-20:]}, indent=1))
 
 
 def find_reference_model(dataset: Path) -> Path:
@@ -70,6 +79,7 @@ def run(
     num_loc: int | None = None,
     visualize: bool = False,
     ply: bool = False,
+    report: bool = False,
     conf: dict[str, Any] | None = None,
 ) -> dict[str, Any]:
     """Run the whole flow; returns the paths it wrote, the timings and (synthetic) the recall."""
@@ -175,7 +185,67 @@ def run(
         "Timings: %s; total %.1f s", ", ".join(f"{k} {v:.1f} s" for k, v in timings.items()), total
     )
     out["timings"]["total"] = total
+    timings_path = record_timings(outputs / "timings.json", "aachen", results.stem, timings)
+    if report:
+        out["report"] = _report(
+            outputs,
+            dataset,
+            images,
+            features_path,
+            sfm_pairs,
+            sfm_matches,
+            sfm_dir,
+            results,
+            timings_path,
+            out.get("recall"),
+            conf,
+        )
     return out
+
+
+def _report(
+    outputs: Path,
+    dataset: Path,
+    images: Path,
+    features: Path,
+    db_pairs: Path,
+    db_matches: Path,
+    sfm_dir: Path,
+    results: Path,
+    timings: Path,
+    recall: dict[str, list[float]] | None,
+    conf: dict[str, Any],
+) -> Path:
+    """report.html from the files the steps wrote: recall table, errors against the truth."""
+    from mambaglue_loc.report import write_report
+
+    thresholds = [f"({m} m, {d}°)" for m, d in evaluation.THRESHOLDS]
+    tables = []
+    if recall is not None:
+        rows = [[condition, *(f"{r:.1f}%" for r in values)] for condition, values in recall.items()]
+        tables.append(("Localization recall", ["condition", *thresholds], rows))
+    ground_truth = dataset / GROUND_TRUTH
+    errors = {}
+    if ground_truth.exists():
+        errors = {
+            name: {"position": position, "rotation": rotation}
+            for name, (position, rotation) in evaluation.query_errors(results, ground_truth).items()
+        }
+    return write_report(
+        outputs / "report.html",
+        title=f"Aachen pipeline: {results.stem}",
+        tables=tables,
+        model=sfm_dir,
+        image_dir=images,
+        features=features,
+        pairs=db_pairs,
+        matches=db_matches,
+        results=results,
+        errors=errors,
+        timings=timings,
+        run=results.stem,
+        queries_per_group=conf["visualize"],
+    )
 
 
 def _visualize(
@@ -227,6 +297,7 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
     parser.add_argument("--num_loc", type=int, default=defaults["num_loc"])
     parser.add_argument("--visualize", action="store_true", help="PNGs of matches and inliers")
     parser.add_argument("--ply", action="store_true", help="PLY of the triangulated points")
+    parser.add_argument("--report", action="store_true", help="write report.html")
     args = parser.parse_args(argv)
     return run(
         args.matcher,
@@ -237,6 +308,7 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
         num_loc=args.num_loc,
         visualize=args.visualize,
         ply=args.ply,
+        report=args.report,
     )
 
 

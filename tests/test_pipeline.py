@@ -6,6 +6,7 @@ import h5py
 import numpy as np
 import pycolmap
 import pytest
+from browser import colour_fraction, open_offline
 
 from mambaglue_loc.synthetic import confs as scene_confs
 from mambaglue_loc.synthetic import generate_scene
@@ -20,8 +21,9 @@ def run(tmp_path_factory):
     root = tmp_path_factory.mktemp("aachen")
     dataset = generate_scene(root / "dataset", seed=0, **SCENE)
     out = aachen.run(
-        "nn-ratio", dataset, root / "outputs", num_covis=5, num_loc=3, visualize=True, ply=True
-    )
+        "nn-ratio", dataset, root / "outputs", num_covis=5, num_loc=3, visualize=True, ply=True,
+        report=True,
+    )  # fmt: skip
     return dataset, root / "outputs", out
 
 
@@ -60,3 +62,18 @@ def test_rerun_redoes_nothing(run):
     again = aachen.run("nn-ratio", dataset, outputs, num_covis=5, num_loc=3)
     assert again["results"].read_text() == before
     assert again["timings"]["triangulation"] < 0.5
+
+
+def test_report_in_browser(run, tmp_path):
+    _, outputs, out = run
+    text = out["report"].read_text()
+    assert out["report"] == outputs / "report.html" and "Localization recall" in text
+    seen = open_offline(out["report"], tmp_path / "report.png")
+    assert seen["errors"] == [] and all(url.startswith("file:") for url in seen["requests"])
+    # 2 day and 2 night queries (3 shown per condition) and 3 database pairs, all decoded.
+    assert len(seen["images"]) == 7 and all(done and width > 0 for done, width in seen["images"])
+    assert colour_fraction(seen["canvas"], (17, 17, 17), 8) < 0.995
+    assert colour_fraction(seen["canvas"], (77, 163, 255)) > 1e-4  # database cameras
+    logs = json.loads(out["results"].with_name(out["results"].name + "_logs.json").read_text())
+    if any(log["success"] for log in logs["queries"].values()):
+        assert colour_fraction(seen["canvas"], (255, 140, 0)) > 1e-5  # localized queries
