@@ -104,7 +104,8 @@ def guess_intrinsics(root: Path, names: list[str], output: Path) -> Path:
 
 
 def _check_image_list(path: Path, names: list[str]) -> None:
-    """Write the image list on the first run; later runs must find the same images."""
+    """Write the image list on the first run; later runs must find the same images (the
+    pairs files are reused as they are)."""
     if not path.exists():
         write_text_atomic(path, "".join(f"{n}\n" for n in names))
         return
@@ -292,6 +293,7 @@ def run(
     }
 
     if queries is not None:
+        _check_image_list(outputs / "queries.txt", query_names)
         if query_list is None:
             query_list = guess_intrinsics(
                 query_root, query_names, outputs / "queries_with_intrinsics.txt"

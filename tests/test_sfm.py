@@ -66,7 +66,16 @@ def test_non_image_file_is_skipped_by_name(photos, caplog):
     assert len(names) == 12 and "README.txt" in caplog.text
 
 
-def test_rerun_skips_every_step(run, photos):
+def test_query_folder_gets_colmaps_guess(photos, tmp_path):
+    root, names, listed = sfm.resolve_queries(photos / "queries")
+    assert listed is None and names == ["query_0001.jpg", "query_0002.jpg"]
+    lines = sfm.guess_intrinsics(root, names, tmp_path / "q.txt").read_text().splitlines()
+    # No EXIF in the rendered JPEGs: focal 1.2 x the longer side, principal point at the centre.
+    assert lines[0].split() == ["query_0001.jpg", "SIMPLE_RADIAL", "320", "240", "384", "160",
+                                "120", "0"]  # fmt: skip
+
+
+def test_rerun_skips_every_step(run, photos, tmp_path):
     outputs, out = run
     steps = [p for p in outputs.rglob("*") if p.is_file() and p.suffix not in (".json", ".html")]
     before = {p: p.stat().st_mtime_ns for p in steps}
@@ -80,6 +89,12 @@ def test_rerun_skips_every_step(run, photos):
     for step in ("features", "pairs", "reconstruction", "query retrieval", "localization"):
         assert again["timings"][step] < 0.5, step
     assert again["summary"]["registered"] == 12
+    fewer = tmp_path / "fewer"
+    fewer.mkdir()
+    for name in ("photo_0001.jpg", "photo_0002.jpg"):
+        (fewer / name).write_bytes((photos / "images" / name).read_bytes())
+    with pytest.raises(ValueError, match="differ from those of .*images.txt.*new --outputs"):
+        sfm.run(fewer, outputs, matcher=MATCHER)
 
 
 def test_same_seed_same_model(run, photos, tmp_path):

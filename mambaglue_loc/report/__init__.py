@@ -122,8 +122,8 @@ def scene_data(
 
 
 def _query_order(logs: dict[str, dict], errors: dict[str, dict], per_group: int) -> list[str]:
-    """A few queries per condition: failures first, then the largest errors (or fewest inliers
-    where there is no ground truth)."""
+    """A few queries per condition, the failures of all conditions first; within a condition,
+    failures then the largest errors (or the fewest inliers where there is no ground truth)."""
     groups: dict[str, list[str]] = {}
     for name in sorted(logs):
         groups.setdefault(evaluation.condition_of(name), []).append(name)
@@ -133,7 +133,8 @@ def _query_order(logs: dict[str, dict], errors: dict[str, dict], per_group: int)
         badness = -error["position"] if error else log.get("num_inliers", 0)
         return (bool(log.get("success")), badness, name)
 
-    return [name for names in groups.values() for name in sorted(names, key=key)[:per_group]]
+    picked = [name for names in groups.values() for name in sorted(names, key=key)[:per_group]]
+    return sorted(picked, key=lambda name: bool(logs[name].get("success")))  # stable
 
 
 def _query_cards(
