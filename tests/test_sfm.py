@@ -10,7 +10,8 @@ import pycolmap
 import pytest
 from browser import colour_fraction, open_offline
 
-from mambaglue_loc import triangulation
+from mambaglue_loc import pairs, triangulation
+from mambaglue_loc.io import parse_pairs
 from mambaglue_loc.synthetic import build_scene, intrinsics, look, render_view
 from mambaglue_loc.synthetic.photos import render_photos
 from pipelines import sfm
@@ -58,6 +59,20 @@ def test_every_photo_registered_at_its_rendered_pose(run):
     saved = json.loads(out["summary_path"].read_text())
     assert saved["registered"] == 12 and len(saved["queries"]["query_0001.jpg"]["pose"]) == 7
     assert pycolmap.Reconstruction(out["sfm"]).num_reg_images() == 12
+
+
+def test_retrieval_pairs_of_a_set_among_itself(run, tmp_path):
+    # What --pairs retrieval (the default above 30 photos) hands the matcher.
+    _, out = run
+    names = out["summary_path"].parent.joinpath("images.txt").read_text().split()
+    pairs_path = pairs.pairs_from_retrieval(
+        out["features"], tmp_path / "pairs.txt", 4, query_list=names, db_list=names
+    )
+    found = parse_pairs(pairs_path)
+    assert len(found) == 4 * len(names) and all(a != b for a, b in found)
+    # The walk's neighbours look alike: most retrieved photos are within 3 steps.
+    steps = [abs(int(a[6:10]) - int(b[6:10])) for a, b in found]
+    assert np.mean(np.array(steps) <= 3) > 0.8
 
 
 def test_non_image_file_is_skipped_by_name(photos, caplog):
