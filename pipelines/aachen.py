@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import argparse
 import contextlib
+import json
 import logging
 import time
 from pathlib import Path
@@ -30,7 +31,12 @@ from mambaglue_loc import (
 )
 from mambaglue_loc.extraction import confs as extractor_confs
 from mambaglue_loc.extraction import extract_features
-from mambaglue_loc.io import parse_pairs, parse_queries_with_intrinsics, read_model
+from mambaglue_loc.io import (
+    parse_pairs,
+    parse_queries_with_intrinsics,
+    read_model,
+    write_text_atomic,
+)
 from mambaglue_loc.lock import locked
 from mambaglue_loc.matching import confs as matcher_confs
 from mambaglue_loc.matching import match_features
@@ -53,6 +59,14 @@ def timed(step: str, timings: dict[str, float]):
     yield
     timings[step] = time.perf_counter() - start
     logger.info("== %s done in %.1f s", step, timings[step])
+
+
+def record_timings(path: Path, pipeline: str, run: str, timings: dict[str, float]) -> Path:
+    """Append one run's step timings to `path` (the last 20 runs are kept), for the report."""
+    runs = json.loads(path.read_text())["runs"] if path.exists() else []
+    finished = time.strftime("%Y-%m-%d %H:%M:%S")
+    runs.append({"pipeline": pipeline, "run": run, "finished": finished, "steps": timings})
+    return write_text_atomic(path, json.dumps({"runs": runs[-20:]}, indent=1))
 
 
 def find_reference_model(dataset: Path) -> Path:
@@ -90,6 +104,7 @@ def _run(
     num_loc: int | None = None,
     visualize: bool = False,
     ply: bool = False,
+    report: bool = False,
     ray: str | None = None,
     workers: int | None = None,
     conf: dict[str, Any] | None = None,
@@ -118,6 +133,9 @@ def _run(
         "Timings: %s; total %.1f s", ", ".join(f"{k} {v:.1f} s" for k, v in timings.items()), total
     )
     out["timings"]["total"] = total
+    timings_path = record_timings(outputs / "timings.json", "aachen", out["results"].stem, timings)
+    if report:
+        out["report"] = _report(outputs, out, timings_path, conf)
     return out
 
 
@@ -209,7 +227,15 @@ def _run_steps(
             overwrite=True,  # cheap, and keeps the results in step with the matches
             **spread,
         )
-    out: dict[str, Any] = {"results": results, "sfm": sfm_dir, "timings": timings}
+    out: dict[str, Any] = {
+        "results": results,
+        "sfm": sfm_dir,
+        "timings": timings,
+        "dataset": dataset,
+        "features": features_path,
+        "db_pairs": sfm_pairs,
+        "db_matches": sfm_matches,
+    }
     ground_truth = dataset / GROUND_TRUTH
     if ground_truth.exists():
         with timed("evaluation", timings):
@@ -225,6 +251,41 @@ def _run_steps(
     if ply:
         out["ply"] = visualization.export_ply(sfm_dir, sfm_dir / "points3D.ply")
     return out
+
+
+def _report(outputs: Path, out: dict[str, Any], timings: Path, conf: dict[str, Any]) -> Path:
+    """report.html from the files the steps wrote (`out`, what `_run_steps` returns): recall
+    table, errors against the truth."""
+    from mambaglue_loc.report import write_report
+
+    results, recall = out["results"], out.get("recall")
+    thresholds = [f"({m} m, {d}°)" for m, d in evaluation.THRESHOLDS]
+    tables = []
+    if recall is not None:
+        rows = [[condition, *(f"{r:.1f}%" for r in values)] for condition, values in recall.items()]
+        tables.append(("Localization recall", ["condition", *thresholds], rows))
+    ground_truth = out["dataset"] / GROUND_TRUTH
+    errors = {}
+    if ground_truth.exists():
+        errors = {
+            name: {"position": position, "rotation": rotation}
+            for name, (position, rotation) in evaluation.query_errors(results, ground_truth).items()
+        }
+    return write_report(
+        outputs / "report.html",
+        title=f"Aachen pipeline: {results.stem}",
+        tables=tables,
+        model=out["sfm"],
+        image_dir=out["dataset"] / "images_upright",
+        features=out["features"],
+        pairs=out["db_pairs"],
+        matches=out["db_matches"],
+        results=results,
+        errors=errors,
+        timings=timings,
+        run=results.stem,
+        queries_per_group=conf["visualize"],
+    )
 
 
 def _visualize(
@@ -276,6 +337,7 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
     parser.add_argument("--num_loc", type=int, default=defaults["num_loc"])
     parser.add_argument("--visualize", action="store_true", help="PNGs of matches and inliers")
     parser.add_argument("--ply", action="store_true", help="PLY of the triangulated points")
+    parser.add_argument("--report", action="store_true", help="write report.html")
     parser.add_argument(
         "--ray", default=defaults["ray"], help='Ray cluster: "local", "auto", host:6379, ray://...'
     )
@@ -290,6 +352,7 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
         num_loc=args.num_loc,
         visualize=args.visualize,
         ply=args.ply,
+        report=args.report,
         ray=args.ray,
         workers=args.workers,
     )
