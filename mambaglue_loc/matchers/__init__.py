@@ -5,7 +5,15 @@ A matcher is a class with `default_conf: dict`, `required_inputs: list[str]`, op
 `__call__(data) -> {"matches0": LongTensor N0 (-1 = none), "matching_scores0": FloatTensor N0}`
 on the torch tensors of ONE pair with hloc's flat keys (`keypoints0` N0 x 2, `descriptors0`
 D x N0, `scores0`, `image_size0` (w, h), optional `scales0`, `oris0`, and the same with `1`).
-Lazy entries keep `import mambaglue_loc` free of torch-model code.
+
+Optionally, a matcher that can reuse work across the pairs of an image also has
+`match_pairs(pairs, features, features_ref=None) -> list[dict]`: `pairs` a list of
+(name0, name1), `features` (and `features_ref` for image 1, default `features`) a mapping from
+image name to that image's arrays without the 0/1 suffix (`keypoints` N x 2, `descriptors`
+D x N, ...: what `io.read_features` returns); it returns, in order, what `__call__` returns for
+each pair, up to float rounding. The learned matcher computes each image's first layer once
+(its pairs share it) and keeps it for `cache_images` images (default 32), so the caller should
+keep the pairs of an image close together; errors name the image. Lazy entries keep `import mambaglue_loc` free of torch-model code.
 """
 
 from __future__ import annotations

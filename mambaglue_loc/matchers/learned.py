@@ -1,5 +1,9 @@
 """The adapter from the file layout (hloc's flat keys, descriptors D x N) to MambaGlue / LightGlue.
 
+`forward` matches one pair; `match_pairs` matches a list of pairs given per-image features and
+computes what depends on one image alone (its tokens, positional encoding and first mixer) once
+per image, kept in a small cache by image name: in hloc's flows an image is in many pairs.
+
 Inference options: `precision` ("fp32"; "bf16" autocast, on CUDA or a CPU with AMX /
 AVX-512-BF16; "fp16" autocast on CUDA; "auto" = fp16 on CUDA, fp32 on CPU), `compile`
 (`torch.compile`, opt-in), and always `torch.inference_mode`. Without shipped weights a preset
@@ -8,14 +12,20 @@ refuses to run unless `allow_random_weights` is set (tests, and the untrained ba
 
 from __future__ import annotations
 
+import collections
+import hashlib
 import logging
+from collections.abc import Mapping, Sequence
 
+import numpy as np
 import torch
 
 from ..models.mambaglue import PRESETS
 from ..precision import autocast
 
 logger = logging.getLogger(__name__)
+
+IMAGE_KEYS = ("keypoints", "descriptors", "image_size", "scales", "oris")  # what the model reads
 
 
 class LearnedMatcher(torch.nn.Module):
@@ -26,6 +36,7 @@ class LearnedMatcher(torch.nn.Module):
         "allow_random_weights": False,  # the untrained model, for tests and baselines
         "precision": "fp32",  # fp32 | bf16 | fp16 | auto
         "compile": False,
+        "cache_images": 32,  # images whose per-image work `match_pairs` keeps (LRU)
         "model": {},  # model conf overrides: depth_confidence, width_confidence, ...
     }
     required_inputs = ["keypoints0", "descriptors0", "keypoints1", "descriptors1"]
@@ -61,27 +72,99 @@ class LearnedMatcher(torch.nn.Module):
         if self.net.conf["add_scale_ori"]:
             self.required_inputs = [*self.required_inputs, "scales0", "oris0", "scales1", "oris1"]
         self._run = torch.compile(self.net) if conf["compile"] else self.net
+        self._cache: collections.OrderedDict[tuple[int, str], tuple[bytes, dict]] = (
+            collections.OrderedDict()
+        )
 
     @torch.inference_mode()
     def forward(self, data: dict[str, torch.Tensor]) -> dict[str, torch.Tensor]:
         """One pair in hloc's flat layout -> matches0 / matching_scores0 (N0)."""
-        images = {}
-        for i in "01":
-            kpts = data[f"keypoints{i}"].float()
-            image = {
-                "keypoints": kpts[None],
-                "descriptors": data[f"descriptors{i}"].float().t()[None],
-            }
-            if f"image_size{i}" in data:
-                image["image_size"] = data[f"image_size{i}"].float().reshape(1, 2)
-            for key in ("scales", "oris"):
-                if f"{key}{i}" in data:
-                    image[key] = data[f"{key}{i}"].float()[None]
-            images[f"image{i}"] = image
+        images = {f"image{i}": self._image(data, i) for i in "01"}
         with autocast(images["image0"]["keypoints"].device, self.conf["precision"]):
             pred = self._run(images)
+        return self._result(pred)
+
+    @torch.inference_mode()
+    def match_pairs(
+        self,
+        pairs: Sequence[tuple[str, str]],
+        features: Mapping[str, Mapping[str, np.ndarray | torch.Tensor]],
+        features_ref: Mapping[str, Mapping[str, np.ndarray | torch.Tensor]] | None = None,
+    ) -> list[dict[str, torch.Tensor]]:
+        """`forward` on each pair (name0, name1), image 0 from `features`, image 1 from
+        `features_ref` (default: `features`), each a mapping from image name to that image's
+        features without the 0/1 suffix (`keypoints` N x 2, `descriptors` D x N, `image_size`,
+        `scales`, `oris`: what `io.read_features` returns, numpy or torch).
+
+        The work that depends on one image alone (`MambaGlue.encode`) is done once per image
+        and kept for `cache_images` images (least recently used first out), keyed by name and
+        checked against a digest of the features, so a reused name with other features is
+        recomputed. Matches are those of `forward` up to float rounding (the first mixer runs
+        per image instead of per pair).
+        """
+        results = []
+        ref = features if features_ref is None else features_ref
+        for name0, name1 in pairs:
+            encoded = [
+                self._encoded(name, source[name], side if source is not features else 0)
+                for name, source, side in ((name0, features, 0), (name1, ref, 1))
+            ]
+            with autocast(encoded[0]["states"].device, self.conf["precision"]):
+                pred = self.net.match_encoded(*encoded)
+            results.append(self._result(pred))
+        return results
+
+    def _encoded(self, name: str, feats: Mapping, side: int) -> dict:
+        """`MambaGlue.encode` of one image, from the cache when its features are unchanged."""
+        needed = [k.rstrip("0") for k in self.required_inputs if k.endswith("0")]
+        absent = [k for k in needed if k not in feats]
+        if absent:
+            raise KeyError(f"Matcher needs {absent}, absent from the features of image {name}")
+        present = [k for k in IMAGE_KEYS if k in feats]
+        digest = hashlib.blake2b(digest_size=16)
+        for k in present:
+            digest.update(np.ascontiguousarray(_numpy(feats[k])))
+        key, digest = (side, name), digest.digest()
+        cache = self._cache
+        if key in cache and cache[key][0] == digest:
+            cache.move_to_end(key)
+            return cache[key][1]
+        image = self._image({k: torch.as_tensor(feats[k]) for k in present}, "")
+        with autocast(self.device, self.conf["precision"]):
+            encoded = self.net.encode(image, name)
+        cache[key] = (digest, encoded)
+        cache.move_to_end(key)
+        while len(cache) > self.conf["cache_images"]:
+            cache.popitem(last=False)
+        return encoded
+
+    def _image(self, data: Mapping[str, torch.Tensor], suffix: str) -> dict[str, torch.Tensor]:
+        """The model's input for one image (a batch of one) from hloc's flat keys + `suffix`."""
+        device = self.device
+        kpts = data[f"keypoints{suffix}"].to(device).float()
+        image = {
+            "keypoints": kpts[None],
+            "descriptors": data[f"descriptors{suffix}"].to(device).float().t()[None],
+        }
+        if f"image_size{suffix}" in data:
+            image["image_size"] = data[f"image_size{suffix}"].to(device).float().reshape(1, 2)
+        for key in ("scales", "oris"):
+            if f"{key}{suffix}" in data:
+                image[key] = data[f"{key}{suffix}"].to(device).float()[None]
+        return image
+
+    @property
+    def device(self) -> torch.device:
+        return self.net.tie_break.device
+
+    @staticmethod
+    def _result(pred: dict) -> dict[str, torch.Tensor]:
         return {
             "matches0": pred["matches0"][0],
             "matching_scores0": pred["matching_scores0"][0].float(),
             "stop": pred["stop"],
         }
+
+
+def _numpy(value) -> np.ndarray:
+    return value.detach().cpu().numpy() if isinstance(value, torch.Tensor) else np.asarray(value)

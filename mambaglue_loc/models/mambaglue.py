@@ -260,23 +260,45 @@ class Mixer(nn.Module):
         """x <- x + MLP([x | m]) for both images, with m = [s | y | z] (`mamba`) or [s]."""
         s0, s1 = self.attention(x0, encoding0, mask0), self.attention(x1, encoding1, mask1)
         if self.mamba is None:
-            return x0 + self.ffn(torch.cat([x0, s0], -1)), x1 + self.ffn(torch.cat([x1, s1], -1))
-        weight, bias = self._first_linear_on_branch()
-        hidden = self.ffn[1:]
+            return self._update(x0, s0), self._update(x1, s1)
         branch0, branch1 = self.mamba.pair(x0, x1, mask0, mask1)
-        return tuple(
-            x + hidden(F.linear(torch.cat([x, s, *branch], -1), weight, bias))
-            for x, s, branch in ((x0, s0, branch0), (x1, s1, branch1))
-        )
+        folded = self._first_linear_on_branch()
+        return self._update(x0, s0, branch0, folded), self._update(x1, s1, branch1, folded)
+
+    def single(self, x: torch.Tensor, encoding: torch.Tensor) -> torch.Tensor:
+        """`forward` for one image without padding: it depends on that image alone, so the
+        first layer's mixer can run once per image and serve all of its pairs."""
+        s = self.attention(x, encoding, None)
+        if self.mamba is None:
+            return self._update(x, s)
+        return self._update(x, s, self.mamba(x, None), self._first_linear_on_branch())
+
+    def _update(self, x, s, branch=None, folded=None) -> torch.Tensor:
+        if branch is None:
+            return x + self.ffn(torch.cat([x, s], -1))
+        weight, bias = folded
+        return x + self.ffn[1:](F.linear(torch.cat([x, s, *branch], -1), weight, bias))
 
     def _first_linear_on_branch(self) -> tuple[torch.Tensor, torch.Tensor]:
         """The MLP's first linear with `out_y` and `out_z` folded in: it reads [x | s | Scan(f(x))
-        | f(x)] (3d wide) instead of [x | s | y | z] (4d), the same map with fewer operations."""
+        | f(x)] (3d wide) instead of [x | s | y | z] (4d), the same map with fewer operations.
+
+        Without autograd the fold is kept and reused while the weights it reads are unchanged
+        (their version counters: an optimiser step or a load bumps them).
+        """
         first, dim = self.ffn[0], self.attention.out_proj.out_features
-        on_xs, on_y, on_z = first.weight.split([2 * dim, dim, dim], 1)
         out_y, out_z = self.mamba.out_y, self.mamba.out_z
+        params = (first.weight, first.bias, out_y.weight, out_y.bias, out_z.weight, out_z.bias)
+        key = tuple((p.data_ptr(), p._version) for p in params)
+        cached = getattr(self, "_folded", None)
+        if cached is not None and cached[0] == key and not torch.is_grad_enabled():
+            return cached[1]
+        on_xs, on_y, on_z = first.weight.split([2 * dim, dim, dim], 1)
         weight = torch.cat([on_xs, on_y @ out_y.weight, on_z @ out_z.weight], 1)
-        return weight, torch.addmv(torch.addmv(first.bias, on_y, out_y.bias), on_z, out_z.bias)
+        bias = torch.addmv(torch.addmv(first.bias, on_y, out_y.bias), on_z, out_z.bias)
+        if not torch.is_grad_enabled():
+            self._folded = (key, (weight, bias))
+        return weight, bias
 
 
 # ---------------------------------------------------------------------------------------------
@@ -368,12 +390,7 @@ class MatchAssignment(nn.Module):
 
     def forward(self, x0, x1, mask0=None, mask1=None) -> torch.Tensor:
         """Log assignment B x (M+1) x (N+1); the last row/column is 'unmatched'."""
-        d = x0.shape[-1]
-        m0, m1 = self.final_proj(x0) / d**0.25, self.final_proj(x1) / d**0.25
-        sim = torch.einsum("bmd,bnd->bmn", m0, m1).float()
-        if mask0 is not None:
-            sim = sim.masked_fill(~(mask0[:, :, None] & mask1[:, None, :]), mask_fill_value(sim))
-        z0, z1 = self.matchability(x0).float(), self.matchability(x1).float()
+        sim, z0, z1 = self._similarity(x0, x1, mask0, mask1)
         b, m, n = sim.shape
         certainties = F.logsigmoid(z0) + F.logsigmoid(z1).transpose(1, 2)
         scores = sim.new_zeros((b, m + 1, n + 1))
@@ -382,17 +399,47 @@ class MatchAssignment(nn.Module):
         scores[:, -1, :-1] = F.logsigmoid(-z1.squeeze(-1))
         return scores
 
+    def match(self, x0, x1, threshold: float, mask0=None, mask1=None):
+        """`filter_matches(self(x0, x1, mask0, mask1), threshold)` without building the
+        (M+1) x (N+1) assignment: the matches need only the row and column maxima of its
+        M x N part, so the two log-softmaxes are summed in place and the matchability terms
+        added along the way. The same sums in another order (tests compare); at 2,048
+        keypoints a third less time than the full assignment (docs/latency.md).
+        """
+        sim, z0, z1 = self._similarity(x0, x1, mask0, mask1)
+        certainty0, certainty1 = F.logsigmoid(z0), F.logsigmoid(z1).transpose(1, 2)
+        work = F.log_softmax(sim, 2).add_(F.log_softmax(sim, 1)).add_(certainty1)
+        values0, indices0 = work.max(2)
+        values1, indices1 = work.add_(certainty0).max(1)
+        return mutual_matches(
+            values0 + certainty0.squeeze(-1), indices0, values1, indices1, threshold
+        )
+
+    def _similarity(self, x0, x1, mask0, mask1):
+        """The similarity B x M x N (masked pairs very negative) and both matchability logits."""
+        d = x0.shape[-1]
+        m0, m1 = self.final_proj(x0) / d**0.25, self.final_proj(x1) / d**0.25
+        sim = torch.einsum("bmd,bnd->bmn", m0, m1).float()
+        if mask0 is not None:
+            sim = sim.masked_fill(~(mask0[:, :, None] & mask1[:, None, :]), mask_fill_value(sim))
+        return sim, self.matchability(x0).float(), self.matchability(x1).float()
+
 
 def filter_matches(scores: torch.Tensor, threshold: float):
     """Mutual nearest neighbours of the assignment whose probability exceeds `threshold`."""
-    max0, max1 = scores[:, :-1, :-1].max(2), scores[:, :-1, :-1].max(1)
-    m0, m1 = max0.indices, max1.indices
+    core = scores[:, :-1, :-1]
+    return mutual_matches(*core.max(2), *core.max(1), threshold)
+
+
+def mutual_matches(values0, m0, values1, m1, threshold: float):
+    """Matches from the row maxima (`values0`, indices `m0`) and column maxima (`values1`,
+    `m1`) of a log assignment: mutual nearest neighbours with probability above `threshold`."""
     indices0 = torch.arange(m0.shape[1], device=m0.device)[None]
     indices1 = torch.arange(m1.shape[1], device=m1.device)[None]
     mutual0 = indices0 == m1.gather(1, m0)
     mutual1 = indices1 == m0.gather(1, m1)
-    zero = scores.new_tensor(0)
-    mscores0 = torch.where(mutual0, max0.values.exp(), zero)
+    zero = values0.new_tensor(0)
+    mscores0 = torch.where(mutual0, values0.exp(), zero)
     mscores1 = torch.where(mutual1, mscores0.gather(1, m1), zero)
     valid0 = mutual0 & (mscores0 > threshold)
     valid1 = mutual1 & valid0.gather(1, m1)
@@ -681,22 +728,72 @@ class MambaGlue(nn.Module):
         }
 
     def _forward_inference(self, im0: dict, im1: dict) -> dict:
-        conf = self.conf
         b, size0, size1 = im0["desc"].shape[0], im0["desc"].shape[1], im1["desc"].shape[1]
         if b == 1:  # drop padding: a single pair needs no masks, and can be pruned
-            im0, im1 = (
-                {k: v[:, im["mask"][0]] if k != "order" else v for k, v in im.items()}
-                for im in (im0, im1)
-            )
+            im0, im1 = (self._drop_padding(im) for im in (im0, im1))
         (x0, enc0, mask0), (x1, enc1, mask1) = self._embed(im0, im1)
-        m, n = x0.shape[1], x1.shape[1]
+        x0, x1 = self.layers[0].mixer(x0, x1, enc0, enc1, mask0, mask1)
+        return self._decode(
+            {"states": x0, "encoding": enc0, "mask": mask0, "order": im0["order"], "size": size0},
+            {"states": x1, "encoding": enc1, "mask": mask1, "order": im1["order"], "size": size1},
+        )
+
+    # -- inference on many pairs: what depends on one image alone is computed once ---------
+    def encode(self, image: dict, which: str = "image") -> dict:
+        """What inference computes from one image alone (a batch of one): its tokens in scan
+        order, their positional encoding and their states after the first layer's mixer.
+
+        Why: in hloc's flows an image takes part in many pairs (a query in all of its
+        retrieval pairs), and none of this depends on the other image; `match_encoded` takes
+        it from there. Inputs as one image of `forward`.
+        """
+        im = self._prepare(image, which)
+        if im["desc"].shape[0] != 1:
+            raise ValueError(
+                f"{which}: encode takes one image (batch of 1), got a batch of "
+                f"{im['desc'].shape[0]}"
+            )
+        size = im["desc"].shape[1]
+        im = self._drop_padding(im)
+        x, encoding = self.input_proj(im["desc"]), self.posenc(im["geometry"])
+        if x.shape[1]:
+            x = self.layers[0].mixer.single(x, encoding)
+        return {"states": x, "encoding": encoding, "mask": None, "order": im["order"], "size": size}
+
+    def match_encoded(self, encoded0: dict, encoded1: dict) -> dict:
+        """`forward`'s inference output for the pair of two `encode` results. The same as
+        `forward` on the pair up to float rounding: there the first mixer runs the pair's two
+        images as one batch, here each alone (tests/test_model.py checks the matches)."""
+        if self.training:
+            raise RuntimeError("match_encoded is for inference: call .eval() first")
+        m, n = encoded0["states"].shape[1], encoded1["states"].shape[1]
+        if m == 0 or n == 0:
+            size0, size1 = encoded0["size"], encoded1["size"]
+            return self._empty_output(1, size0, size1, encoded0["states"].device)
+        return self._decode(encoded0, encoded1)
+
+    @staticmethod
+    def _drop_padding(im: dict) -> dict:
+        """A batch of one without its padded keypoints (the order keeps them, last)."""
+        return {k: v[:, im["mask"][0]] if k != "order" else v for k, v in im.items()}
+
+    def _decode(self, im0: dict, im1: dict) -> dict:
+        """From the states after the first layer's mixer: the layers (with the exit test and
+        pruning), the assignment, and the matches in the caller's keypoint indices."""
+        conf = self.conf
+        x0, enc0, mask0, x1, enc1, mask1 = (
+            im[k] for im in (im0, im1) for k in ("states", "encoding", "mask")
+        )
+        b, m, n = x0.shape[0], x0.shape[1], x1.shape[1]
         ind0 = torch.arange(m, device=x0.device)[None].expand(b, -1)
         ind1 = torch.arange(n, device=x0.device)[None].expand(b, -1)
         prune0, prune1 = torch.ones_like(ind0), torch.ones_like(ind1)
         early_stop = conf["depth_confidence"] > 0
         prune = conf["width_confidence"] > 0 and b == 1
         for i, layer in enumerate(self.layers):
-            x0, x1 = layer(x0, x1, enc0, enc1, mask0, mask1)
+            if i > 0:  # the first layer's mixer ran already, per pair or per image
+                x0, x1 = layer.mixer(x0, x1, enc0, enc1, mask0, mask1)
+            x0, x1 = layer.cross(x0, x1, mask0, mask1)
             if i == len(self.layers) - 1 or not (early_stop or prune):
                 continue
             c0, c1 = self.confidence[i](x0), self.confidence[i](x1)
@@ -716,13 +813,15 @@ class MambaGlue(nn.Module):
                 )
                 prune0[:, ind0[0]] += 1
                 prune1[:, ind1[0]] += 1
-        scores = self.log_assignment[i](x0, x1, mask0, mask1)
-        m0, m1, mscores0, mscores1 = filter_matches(scores, conf["filter_threshold"])
+        m0, m1, mscores0, mscores1 = self.log_assignment[i].match(
+            x0, x1, conf["filter_threshold"], mask0, mask1
+        )
         if mask0 is not None:
             m0, mscores0 = m0.masked_fill(~mask0, -1), mscores0.masked_fill(~mask0, 0)
             m1, mscores1 = m1.masked_fill(~mask1, -1), mscores1.masked_fill(~mask1, 0)
         # Back from pruned, sorted tokens to the caller's keypoint indices.
         order0, order1 = im0["order"][:, :m], im1["order"][:, :n]  # padding was last
+        size0, size1 = im0["size"], im1["size"]
         out0 = self._scatter_back(m0, mscores0, ind0, ind1, order0, order1, prune0, size0)
         out1 = self._scatter_back(m1, mscores1, ind1, ind0, order1, order0, prune1, size1)
         return self._output(*out0, *out1, stop=i + 1)
