@@ -95,3 +95,34 @@ def test_match_pairs_names_the_image_with_bad_features():
     del bad["b"]["scales"]
     with pytest.raises(KeyError, match="scales.*image b"):
         matcher.match_pairs([("a", "b")], bad)
+
+
+def test_compile_falls_back_to_eager_without_a_compiler(monkeypatch, caplog):
+    from torch._inductor import config
+
+    monkeypatch.setattr(config.cpp, "cxx", ("/nonexistent/c++",))
+    conf = {"allow_random_weights": True, "compile": True, "model": {"n_layers": 2}}
+    matcher = LearnedMatcher(conf)
+    assert matcher._run is matcher.net and "no C++ compiler" in caplog.text
+    features = {"a": sift_like(20, 1), "b": sift_like(20, 2)}
+    out = matcher(_to_data(features["a"], features["b"], "cpu"))
+    assert out["matches0"].shape == (20,)
+
+
+def test_kept_mixer_fold_follows_weight_changes():
+    """Without autograd the mixer keeps its folded first linear; a change of the weights (as an
+    optimiser step or a load makes) must be seen at the next call."""
+    torch.manual_seed(0)
+    mixer = sharp_model().layers[0].mixer
+    torch.nn.init.normal_(mixer.ffn[-1].weight, std=0.1)  # not the identity it starts as
+    x, enc = torch.randn(1, 12, 64), torch.randn(2, 1, 1, 12, 32)
+    with torch.no_grad():
+        before = mixer.single(x, enc)
+        assert torch.equal(mixer.single(x, enc), before)
+        mixer.mamba.out_y.weight.add_(0.5)
+        mixer.ffn[0].weight.mul_(2)
+        after = mixer.single(x, enc)
+    with torch.enable_grad():
+        fresh = mixer.single(x, enc)  # computed anew: grad mode never reuses the fold
+    assert not torch.allclose(after, before)
+    torch.testing.assert_close(after, fresh.detach())

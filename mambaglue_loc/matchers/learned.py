@@ -6,8 +6,9 @@ per image, kept in a small cache by image name: in hloc's flows an image is in m
 
 Inference options: `precision` ("fp32"; "bf16" autocast, on CUDA or a CPU with AMX /
 AVX-512-BF16; "fp16" autocast on CUDA; "auto" = fp16 on CUDA, fp32 on CPU), `compile`
-(`torch.compile`, opt-in), and always `torch.inference_mode`. Without shipped weights a preset
-refuses to run unless `allow_random_weights` is set (tests, and the untrained baseline).
+(`torch.compile` of `forward`, opt-in, see docs/latency.md: eager with a log line where no C++
+compiler is found), and always `torch.inference_mode`. Without shipped weights a preset refuses
+to run unless `allow_random_weights` is set (tests, and the untrained baseline).
 """
 
 from __future__ import annotations
@@ -71,7 +72,7 @@ class LearnedMatcher(torch.nn.Module):
         self.descriptor_dim = self.net.conf["input_dim"]
         if self.net.conf["add_scale_ori"]:
             self.required_inputs = [*self.required_inputs, "scales0", "oris0", "scales1", "oris1"]
-        self._run = torch.compile(self.net) if conf["compile"] else self.net
+        self._run = compiled(self.net) if conf["compile"] else self.net
         self._cache: collections.OrderedDict[tuple[int, str], tuple[bytes, dict]] = (
             collections.OrderedDict()
         )
@@ -164,6 +165,19 @@ class LearnedMatcher(torch.nn.Module):
             "matching_scores0": pred["matching_scores0"][0].float(),
             "stop": pred["stop"],
         }
+
+
+def compiled(net: torch.nn.Module) -> torch.nn.Module:
+    """`torch.compile(net)` where inductor finds the C++ compiler it builds CPU kernels with;
+    else `net` itself, with a log line, rather than a failure at the first pair."""
+    try:
+        from torch._inductor.cpp_builder import get_cpp_compiler
+
+        get_cpp_compiler()
+    except Exception as error:  # inductor raises its own InvalidCxxCompiler, or ImportError
+        logger.warning("compile: no C++ compiler for torch.compile (%s); running eager", error)
+        return net
+    return torch.compile(net, dynamic=True)
 
 
 def _numpy(value) -> np.ndarray:

@@ -289,14 +289,16 @@ class Mixer(nn.Module):
         first, dim = self.ffn[0], self.attention.out_proj.out_features
         out_y, out_z = self.mamba.out_y, self.mamba.out_z
         params = (first.weight, first.bias, out_y.weight, out_y.bias, out_z.weight, out_z.bias)
-        key = tuple((p.data_ptr(), p._version) for p in params)
+        # Inference tensors (weights loaded under inference_mode) have no version counter.
+        reuse = not torch.is_grad_enabled() and not any(p.is_inference() for p in params)
+        key = tuple((p.data_ptr(), p._version) for p in params) if reuse else None
         cached = getattr(self, "_folded", None)
-        if cached is not None and cached[0] == key and not torch.is_grad_enabled():
+        if reuse and cached is not None and cached[0] == key:
             return cached[1]
         on_xs, on_y, on_z = first.weight.split([2 * dim, dim, dim], 1)
         weight = torch.cat([on_xs, on_y @ out_y.weight, on_z @ out_z.weight], 1)
         bias = torch.addmv(torch.addmv(first.bias, on_y, out_y.bias), on_z, out_z.bias)
-        if not torch.is_grad_enabled():
+        if reuse:
             self._folded = (key, (weight, bias))
         return weight, bias
 
