@@ -4,11 +4,11 @@ the cheaper assignment gives those of the full one, and the matcher's cache is b
 import numpy as np
 import pytest
 import torch
+from test_model import make_image, matched_pair, sharp_model
 
 from mambaglue_loc.matchers.learned import LearnedMatcher
 from mambaglue_loc.matching import _to_data
 from mambaglue_loc.models import LightGlue, MambaGlue
-from tests.test_model import make_image, matched_pair, sharp_model
 
 
 @pytest.mark.parametrize("cls", [MambaGlue, LightGlue])
