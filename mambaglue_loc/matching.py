@@ -112,6 +112,15 @@ def _prefetch(load, items: list, size: int = PREFETCH) -> Iterator:
         thread.join()
 
 
+def _writable(feats: dict) -> dict:
+    """An image's arrays, copied where they are read-only (from Ray's object store): torch
+    takes only writable arrays."""
+    return {
+        k: v.copy() if isinstance(v, np.ndarray) and not v.flags.writeable else v
+        for k, v in feats.items()
+    }
+
+
 def _to_data(feats0: dict, feats1: dict, device) -> dict:
     """hloc's flat per-pair dict of torch tensors: keypoints0, descriptors0, ..., image_size1."""
     import torch
@@ -119,8 +128,7 @@ def _to_data(feats0: dict, feats1: dict, device) -> dict:
     data = {}
     for suffix, feats in (("0", feats0), ("1", feats1)):
         for key, value in feats.items():
-            if isinstance(value, np.ndarray):  # read-only from Ray's object store: copied
-                value = value if value.flags.writeable else value.copy()
+            if isinstance(value, np.ndarray):
                 data[key + suffix] = torch.from_numpy(value).to(device)
     return data
 
@@ -242,8 +250,12 @@ class _ChunkMatcher:
         self.side1 = side1
 
     def __call__(self, chunk: list[tuple[str, str]], shared: dict) -> list:
-        features0 = {a: shared[(0, a)] for a, _ in chunk}
-        features1 = {b: shared[(self.side1, b)] for _, b in chunk}
+        features0 = {a: _writable(shared[(0, a)]) for a, _ in chunk}
+        if self.side1 == 0:  # one file: one dict, so an image's work is shared by both sides
+            features0.update({b: _writable(shared[(0, b)]) for _, b in chunk if b not in features0})
+            features1 = features0
+        else:
+            features1 = {b: _writable(shared[(1, b)]) for _, b in chunk}
         return _match_chunk(self.matcher, chunk, (features0, features1))
 
 
@@ -252,11 +264,26 @@ def _match_chunk(
 ) -> list[tuple[np.ndarray, np.ndarray]]:
     """(matches0, scores0) of each pair of `chunk`, given the feature arrays of its images as
     two dicts, image name -> arrays, of the images 0 and the images 1. The one place that
-    calls the matcher: the same in this process and in a Ray actor."""
+    calls the matcher: the same in this process and in a Ray actor. A matcher with
+    `match_pairs` gets the chunk's pairs in one call (it reuses the work of an image)."""
     dim = getattr(matcher, "descriptor_dim", None)
-    device = _device()
     features0, features1 = features
-    return [_match_pair(matcher, features0[a], features1[b], a, b, dim, device) for a, b in chunk]
+    results: dict[tuple[str, str], tuple[np.ndarray, np.ndarray]] = {}
+    todo = []
+    for a, b in chunk:
+        n0 = _check_pair(features0[a], features1[b], a, b, dim)
+        if n0 is None:
+            todo.append((a, b))
+        else:  # an image without keypoints: nothing to match
+            results[(a, b)] = _no_matches(n0)
+    if hasattr(matcher, "match_pairs"):
+        preds = matcher.match_pairs(todo, features0, None if features1 is features0 else features1)
+    else:
+        device = _device()
+        preds = [_call_matcher(matcher, features0[a], features1[b], a, b, device) for a, b in todo]
+    for (a, b), pred in zip(todo, preds, strict=True):
+        results[(a, b)] = _checked_result(pred, a, b, features0[a], features1[b])
+    return [results[pair] for pair in chunk]
 
 
 def _pairs_to_do(
@@ -271,8 +298,9 @@ def _pairs_to_do(
     return pairs
 
 
-def _match_pair(matcher, feats0, feats1, name0, name1, dim, device):
-    """matches0 and scores0 of one pair as numpy arrays, checking what the matcher needs."""
+def _check_pair(feats0: dict, feats1: dict, name0: str, name1: str, dim: int | None):
+    """Refuse descriptors the matcher cannot take; the number of keypoints of image 0 when
+    either image has none (nothing to match), else None."""
     d0, d1 = feats0["descriptors"].shape[0], feats1["descriptors"].shape[0]
     if d0 != d1 or (dim is not None and d0 != dim):
         raise ValueError(
@@ -280,13 +308,34 @@ def _match_pair(matcher, feats0, feats1, name0, name1, dim, device):
             + (f", the matcher expects {dim}" if dim is not None else ", they must agree")
         )
     n0, n1 = len(feats0["keypoints"]), len(feats1["keypoints"])
-    if n0 == 0 or n1 == 0:
-        return np.full(n0, -1, np.int64), np.zeros(n0, np.float32)
+    return n0 if n0 == 0 or n1 == 0 else None
+
+
+def _match_pair(matcher, feats0, feats1, name0, name1, dim, device):
+    """One pair as `match_features` matches it, one call of the matcher (the benchmarks')."""
+    n0 = _check_pair(feats0, feats1, name0, name1, dim)
+    if n0 is not None:
+        return _no_matches(n0)
+    pred = _call_matcher(matcher, feats0, feats1, name0, name1, device)
+    return _checked_result(pred, name0, name1, feats0, feats1)
+
+
+def _no_matches(n0: int) -> tuple[np.ndarray, np.ndarray]:
+    return np.full(n0, -1, np.int64), np.zeros(n0, np.float32)
+
+
+def _call_matcher(matcher, feats0: dict, feats1: dict, name0: str, name1: str, device) -> dict:
+    """The matcher's one-pair call on hloc's flat per-pair layout."""
     data = _to_data(feats0, feats1, device)
     absent = [k for k in getattr(matcher, "required_inputs", []) if k not in data]
     if absent:
         raise KeyError(f"Matcher needs {absent}, absent from the features of ({name0}, {name1})")
-    pred = matcher(data)
+    return matcher(data)
+
+
+def _checked_result(pred: dict, name0: str, name1: str, feats0: dict, feats1: dict):
+    """matches0 and scores0 of one pair as numpy arrays, refused where they cannot be right."""
+    n0, n1 = len(feats0["keypoints"]), len(feats1["keypoints"])
     matches0 = pred["matches0"].reshape(-1).cpu().numpy()
     scores0 = pred["matching_scores0"].reshape(-1).float().cpu().numpy()
     if len(matches0) != n0 or matches0.max(initial=-1) >= n1 or matches0.min(initial=-1) < -1:
