@@ -169,7 +169,6 @@ def match_features(
 
     pair_list = io.parse_pairs(pairs) if isinstance(pairs, (str, Path)) else list(pairs)
     pair_list = dedupe_pairs([(str(a), str(b)) for a, b in pair_list])
-    memory.bound_heap()  # flat peak memory over any number of pairs (see memory.py)
 
     get_matcher(conf["model"]["name"])  # an unknown matcher fails here, not in an actor
     source0 = _FeatureSource(features)
@@ -244,6 +243,7 @@ class _ChunkMatcher:
     features come as `{(side, name): arrays}` (side 1 is 0 when both come from one file)."""
 
     def __init__(self, model_conf: dict, side1: int):
+        memory.bound_heap()  # flat peak memory over any number of pairs, in whichever process
         model_conf = dict(model_conf)
         matcher = get_matcher(model_conf.pop("name"))(model_conf)
         self.matcher = matcher.to(_device()).eval() if hasattr(matcher, "to") else matcher
