@@ -3,7 +3,6 @@ the command end to end on photos drawn here (no wallpaper packages needed)."""
 
 from __future__ import annotations
 
-import hashlib
 import importlib.util
 import json
 import math
@@ -11,11 +10,11 @@ import subprocess
 import sys
 from pathlib import Path
 
-import cv2
 import h5py
 import numpy as np
 import pytest
 
+from mambaglue_loc.benchmark.paper import quick_photos
 from mambaglue_loc.eval import homography as ev
 from mambaglue_loc.geometry import warp_points
 from mambaglue_loc.train.trainer import load_conf
@@ -181,23 +180,7 @@ def test_descriptor_ranks_count_the_more_similar_descriptors_on_each_side():
 
 def _write_photos(folder, count: int = 3) -> None:
     """Textured photos whose names fall in the validation split (hash bucket < val_percent)."""
-    folder.mkdir()
-    names = (f"photo_{k:03d}.png" for k in range(1000))
-    val = [n for n in names if int(hashlib.md5(n.encode()).hexdigest(), 16) % 100 < 20]
-    for seed, name in enumerate(val[:count]):
-        rng = np.random.default_rng(seed)
-        h, w = 600, 800
-        cells = rng.integers(0, 256, (h // 40, w // 40, 3), dtype=np.uint8)
-        image = cv2.resize(cells, (w, h), interpolation=cv2.INTER_CUBIC)
-        for _ in range(400):
-            colour = tuple(int(v) for v in rng.integers(0, 256, 3))
-            x, y = int(rng.integers(0, w)), int(rng.integers(0, h))
-            if rng.random() < 0.5:
-                cv2.circle(image, (x, y), int(rng.integers(3, 20)), colour, -1)
-            else:
-                size = rng.integers(4, 40, 2)
-                cv2.rectangle(image, (x, y), (x + int(size[0]), y + int(size[1])), colour, -1)
-        cv2.imwrite(str(folder / name), image)
+    quick_photos(folder, count)
     (folder / "photo_not_val.png").write_bytes(b"")  # train split: never read (would fail)
 
 

@@ -312,14 +312,19 @@ def seed_mean_auc(errors: np.ndarray, thresholds: tuple[float, ...]) -> list[flo
     return seed_aucs(errors, thresholds).mean(0).tolist()
 
 
-def summarize(records: list[dict]) -> dict:
-    """Means over pairs (precision and counts in %/per pair) and the AUCs in %."""
-    out = {
+def pair_means(records: list[dict]) -> dict:
+    """Means over pairs of the precision (%), the correct and all matches, and the ms per pair."""
+    return {
         "precision": 100 * float(np.mean([r["precision"] for r in records])),
         "correct": float(np.mean([r["correct"] for r in records])),
         "matches": float(np.mean([r["matches"] for r in records])),
         "ms_per_pair": 1000 * float(np.mean([r["seconds"] for r in records])),
     }
+
+
+def summarize(records: list[dict]) -> dict:
+    """Means over pairs (precision and counts in %/per pair) and the AUCs in %."""
+    out = pair_means(records)
     robust = seed_aucs(np.array([r["robust_errors"] for r in records], np.float64), AUC_PX)
     aucs = {
         "robust": robust.mean(0),
@@ -545,15 +550,20 @@ def _exit_test_table(report: dict) -> list[str]:
     return lines
 
 
-def write_section(path: Path, section: str, title: str = "# Homography evaluation") -> Path:
-    """Put `section` between the result markers of `path`, keeping everything outside them;
+def write_section(
+    path: Path,
+    section: str,
+    title: str = "# Homography evaluation",
+    markers: tuple[str, str] = MARKERS,
+) -> Path:
+    """Put `section` between the result `markers` of `path`, keeping everything outside them;
     appended (file created) when the markers are absent."""
     path = Path(path)
     text = path.read_text() if path.exists() else f"{title}\n"
-    block = f"{MARKERS[0]}\n{section.rstrip()}\n{MARKERS[1]}"
-    start, end = text.find(MARKERS[0]), text.find(MARKERS[1])
+    block = f"{markers[0]}\n{section.rstrip()}\n{markers[1]}"
+    start, end = text.find(markers[0]), text.find(markers[1])
     if start >= 0 and end > start:
-        text = text[:start] + block + text[end + len(MARKERS[1]) :]
+        text = text[:start] + block + text[end + len(markers[1]) :]
     else:
         text = text.rstrip("\n") + "\n\n" + block + "\n"
     return io.write_text_atomic(path, text)

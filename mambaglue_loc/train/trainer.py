@@ -267,6 +267,27 @@ def stage_parameters(model: MambaGlue, stage: dict) -> list[torch.nn.Parameter]:
     return params
 
 
+def load_init_weights(model: MambaGlue, weights: str | Path, skip: tuple[str, ...] = ()) -> None:
+    """Start from trained weights; parameters whose names start with a prefix of `skip` keep
+    their initialisation (`init_skip: [confidence.]` gives a preset new confidence heads on
+    frozen matching weights). Everything else must fit the model exactly."""
+    if not skip:
+        model.load_weights(weights)
+        return
+    checkpoint = MambaGlue._read_weights(weights)
+    state = {k: v for k, v in checkpoint["model"].items() if not k.startswith(skip)}
+    try:
+        missing, unexpected = model.load_state_dict(state, strict=False)
+    except RuntimeError as error:
+        raise ValueError(f"Weights {checkpoint['path']} do not fit the model: {error}") from None
+    missing = [k for k in missing if not k.startswith(skip)]
+    if missing or unexpected:
+        raise ValueError(
+            f"Weights {checkpoint['path']} do not fit the model outside {list(skip)}: "
+            f"missing {missing}, unexpected {unexpected}"
+        )
+
+
 def train(
     conf: dict,
     output: Path,
@@ -299,7 +320,7 @@ def train(
             f"stages end at step {total}"
         )
     if step == 0 and conf.get("init_weights"):  # fine-tuning: trained weights, not the init
-        model.load_weights(conf["init_weights"])
+        load_init_weights(model, conf["init_weights"], tuple(conf.get("init_skip", ())))
         logger.info("Starting from the weights %s", conf["init_weights"])
     output.mkdir(parents=True, exist_ok=True)  # only now: a refused run leaves nothing behind
     with open(output / "conf.yaml", "w") as f:
