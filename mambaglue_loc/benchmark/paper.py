@@ -53,7 +53,7 @@ SIZES = {  # sized for 2 shared CPU cores; the full run's sizes are stated in do
         "max_keypoints": 1024,
         "ransac_seeds": 4,
         "pose": "default",
-        "aachen_seeds": [1],
+        "aachen_seeds": [1, 2],
         # smaller than the default scene (40 db, 15 + 15 queries, 20 pairs each): minutes each
         "aachen": {
             "scene": {"conf": "default", "num_db": 24, "num_day": 8, "num_night": 8},
@@ -340,7 +340,8 @@ def machine() -> str:
     flags = cpuinfo.read_text() if cpuinfo.exists() else ""
     bf16 = ", AVX-512-BF16" if "avx512_bf16" in flags else ""
     gpu = f", GPU {torch.cuda.get_device_name()}" if torch.cuda.is_available() else ""
-    return f"{cpu}{bf16}, {torch.get_num_threads()} torch threads{gpu}"
+    threads = torch.get_num_threads()
+    return f"{cpu}{bf16}, {threads} torch thread{'s' if threads != 1 else ''}{gpu}"
 
 
 def _f(value, digits: int = 1) -> str:
@@ -528,7 +529,8 @@ def figures(results: dict, folder: Path) -> list[Path]:
                 ks = [int(k) for k in curves["layers"]]
                 for est, style in (("robust", "-o"), ("dlt", "--s")):
                     ys = [m[f"{est}_auc@3px"] for m in curves["layers"].values()]
-                    ax.plot(ks, ys, style, color=COLOURS[label], label=f"{label} {est}", ms=3)
+                    name = f"{label}, {'LO-RANSAC' if est == 'robust' else 'DLT'}"
+                    ax.plot(ks, ys, style, color=COLOURS[label], label=name, ms=3)
             ax.set_title(f"{condition}: AUC@3px, stop after layer k")
             ax.set_xlabel("layers k (no exit test)")
             ax = axes[row, 1]
@@ -536,7 +538,7 @@ def figures(results: dict, folder: Path) -> list[Path]:
                 xs = [curves["alpha"][f"{a:g}"]["layers"] for a in ALPHAS]
                 ys = [curves["alpha"][f"{a:g}"]["robust_auc@3px"] for a in ALPHAS]
                 ax.plot(xs, ys, "-o", color=COLOURS[label], label=label, ms=3)
-            ax.set_title(f"{condition}: LO-RANSAC AUC@3px vs layers run (α sweep)")
+            ax.set_title(f"{condition}: LO-RANSAC AUC@3px by layers run (α)")
             ax.set_xlabel("mean layers run")
         axes[0, 0].legend(fontsize=6)
         axes[0, 1].legend(fontsize=6)
@@ -635,8 +637,9 @@ def report_markdown(results: dict, meta: dict, images: list[Path], output: Path)
     shared = " (shared with other jobs: timings are indicative only)" if meta["shared"] else ""
     header = (
         f"Command: `{meta['command']}` — machine: {meta['machine']}{shared}"
-        f" — run {meta['date']}, wall time {meta['wall_minutes']:.0f} min for the sections "
-        "computed in that run (a section cached by an earlier run is read back)."
+        f" — report written {meta['date']}. Each section states when it was computed and how "
+        "long that call took; work cached by an earlier call (a section, an ablation model, an "
+        "Aachen run) is read back, not counted again."
     )
     lines = [
         "Written by `python -m mambaglue_loc.benchmark.paper` (the text between these markers "
@@ -693,8 +696,9 @@ def report_markdown(results: dict, meta: dict, images: list[Path], output: Path)
             f"{_scene_words(r['options'])}, SIFT; recall in % as the "
             "mean over the scenes, at the project's thresholds (Aachen's (5 m, 10°), not the "
             "paper's printed (1 m, 10°)); pairs/s = database and query pairs matched over the "
-            "seconds of both matching steps. Computed "
-            f"{section_dates['localization']}.",
+            "seconds of both matching steps; the Aachen runs took "
+            f"{sum(x['total_seconds'] for x in r['runs'].values()) / 60:.0f} min in all. "
+            f"Computed {section_dates['localization']}.",
             "",
             PAPER["localization"],
             *localization_table(r),
@@ -731,6 +735,7 @@ def run(
     output: Path | None = None,
     photo_dirs: list[str] | None = None,
     shared: bool = False,
+    aachen_seeds: list[int] | None = None,
     command: str = "",
 ) -> Path:
     """Run (or read back from `work`) each section; write the report and figures. Quick runs
@@ -739,7 +744,9 @@ def run(
     if unknown:
         raise ValueError(f"Unknown sections {sorted(unknown)}; known: {list(SECTIONS)}")
     size_name = "quick" if quick else "full"
-    size = SIZES[size_name]
+    size = dict(SIZES[size_name])
+    if aachen_seeds is not None:
+        size["aachen_seeds"] = list(aachen_seeds)
     work = Path(work or f"runs/paper-{size_name}")
     output = Path(output or (work / "benchmarks.md" if quick else "docs/benchmarks.md"))
     if quick and photo_dirs is None:
@@ -799,6 +806,9 @@ def main(argv: list[str] | None = None) -> Path:
     parser.add_argument(
         "--shared", action="store_true", help="say in the report that other jobs shared the CPU"
     )
+    parser.add_argument(
+        "--aachen_seeds", default=None, help="comma-separated scene seeds of Table III"
+    )
     args = parser.parse_args(argv)
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(levelname)s %(message)s")
     if args.threads:
@@ -811,6 +821,7 @@ def main(argv: list[str] | None = None) -> Path:
         args.output,
         args.photo_dirs.split(",") if args.photo_dirs else None,
         args.shared,
+        [int(x) for x in args.aachen_seeds.split(",")] if args.aachen_seeds else None,
         shlex.join(["python", "-m", "mambaglue_loc.benchmark.paper", *raw]),
     )
 

@@ -137,7 +137,10 @@ def estimate_relative_pose(
     if method != "ransac":
         raise ValueError(f"Unknown relative pose estimator {method!r}: {ESTIMATORS}")
     cv2.setRNGSeed(seed)
-    E, mask = cv2.findEssentialMat(p0, p1, K, cv2.RANSAC, 0.99999, threshold)
+    try:
+        E, mask = cv2.findEssentialMat(p0, p1, K, cv2.RANSAC, 0.99999, threshold)
+    except cv2.error:  # degenerate samples (e.g. a handful of near-collinear points)
+        return None, None
     if E is None or E.shape != (3, 3):  # several stacked solutions: take none, as a failure
         return None, None
     _, R, t, _ = cv2.recoverPose(E, p0, p1, K, mask=mask)
