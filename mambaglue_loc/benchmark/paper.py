@@ -87,7 +87,7 @@ SECTION_SIZES = {  # the sizes each section depends on: its cache is reused whil
 
 def deep_regressor_conf() -> dict:
     """The LightGlue preset with the deep confidence heads of `lightglue_deep_sift` (its matching
-    weights are lightglue_sift's, frozen: configs/train/lightglue_deep_sift.yaml)."""
+    weights are lightglue_sift's, frozen: configs/train/ablation_lightglue_deep_sift.yaml)."""
     return merge(
         ev.matcher_conf("lightglue"),
         {"model": {"weights": "lightglue_deep_sift", "model": {"confidence_head": "deep"}}},
@@ -714,7 +714,7 @@ def report_markdown(results: dict, meta: dict, images: list[Path], output: Path)
             "k's, the exit test at α takes the first layer whose share of confident points "
             "exceeds α (point pruning off, so α = 1.0 is full depth). "
             f"`{DEEP_LABEL}` is `lightglue_sift` with MambaGlue's deep heads "
-            "(`lightglue_deep_sift`, configs/train/lightglue_deep_sift.yaml). Computed "
+            "(`lightglue_deep_sift`, configs/train/ablation_lightglue_deep_sift.yaml). Computed "
             f"{section_dates['ablation']}.",
             "",
             PAPER["ablation"],

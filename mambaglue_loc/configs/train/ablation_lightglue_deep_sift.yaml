@@ -4,9 +4,10 @@
 # confidence stages: change_weight 10, lr 1e-3), 60 + 40 steps of 4 of 400 homography pairs of
 # the training photos (sized for 2 shared CPU cores, 11-28 s a step there; after the first 60
 # the heads still ranked changing points above final ones, ranking AUC 0.32 on validation):
-#   python -m mambaglue_loc.train --conf configs/train/lightglue_deep_sift.yaml \
+#   python -m mambaglue_loc.train --conf configs/train/ablation_lightglue_deep_sift.yaml \
 #       --output runs/lightglue_deep_sift --threads 1
 # then copy runs/lightglue_deep_sift/weights.pth to mambaglue_loc/weights/lightglue_deep_sift.pth.
+# Not a lightglue_* twin recipe (no MambaGlue run shares it), hence its name.
 base: sift.yaml
 init_weights: lightglue_sift
 init_skip: [confidence.]  # the linear heads do not fit the deep ones: those start untrained
