@@ -327,7 +327,7 @@ def section_ray(conf: dict, workdir: Path, results: Results, checkouts: dict) ->
     """One process of `threads` threads vs Ray `local` with 1 and 2 workers of 1 thread each."""
     supported = ray_support()
     if not {"ray_address", "workers"} <= supported:
-        message = "match_features has no ray_address/workers in this checkout: section skipped"
+        message = "match_features has no ray_address/workers in this checkout"
         logger.warning(message)
         return {"skipped": message}
     name = conf["scenes"]["pairs"]
