@@ -182,6 +182,8 @@ def extract_features(
         )
         for chunk, chunk_features in zip(chunks, results, strict=True):
             for name, features in zip(chunk, chunk_features, strict=True):
+                if isinstance(features, ValueError):  # a bad image: the ones before it are kept
+                    raise features
                 io.write_features(writer, name, features, as_half=as_half)
     return feature_path
 
@@ -195,13 +197,18 @@ class _ChunkExtractor:
         self.preprocessing = preprocessing
         self.image_dir = image_dir
 
-    def __call__(self, names: list[str], images: dict[str, bytes]) -> list[dict]:
-        return [
-            extract_image(
-                self.extractor, decode_image(images[n], self.image_dir / n), self.preprocessing
-            )
-            for n in names
-        ]
+    def __call__(self, names: list[str], images: dict[str, bytes]) -> list[dict | ValueError]:
+        """The features of each image, or the error of an image that does not decode, in its
+        place: the driver writes the images before it, then raises it."""
+        out: list[dict | ValueError] = []
+        for name in names:
+            try:
+                image = decode_image(images[name], self.image_dir / name)
+            except ValueError as error:
+                out.append(error)
+                break
+            out.append(extract_image(self.extractor, image, self.preprocessing))
+        return out
 
 
 def main(argv: list[str] | None = None) -> Path:

@@ -3,6 +3,7 @@ attribute, every text file, and the triangulated model's images and points."""
 
 from __future__ import annotations
 
+import json
 from pathlib import Path
 
 import h5py
@@ -57,6 +58,9 @@ def outputs_content(folder: Path) -> dict:
                 out[rel] = model_content(path)
         elif path.suffix == ".h5":
             out[rel] = h5_content(path)
+        elif path.name == "timings.json":  # a log of finished runs: the last one's steps
+            last = json.loads(path.read_text())["runs"][-1]
+            out[rel] = (last["pipeline"], last["run"], sorted(last["steps"]))
         elif path.suffix in (".txt", ".json"):
             out[rel] = path.read_text()
     return out
