@@ -61,6 +61,25 @@ def test_every_photo_registered_at_its_rendered_pose(run):
     assert pycolmap.Reconstruction(out["sfm"]).num_reg_images() == 12
 
 
+def test_day_photos_mixed_with_night_register(tmp_path):
+    # 9 day + 3 night photos of the walk. A night photo may stay out (docs/pipeline.md: the
+    # first of the walk, with one day neighbour, for some seeds); every day photo registers.
+    root = render_photos(tmp_path / "photos", 12, seed=0, num_night=3)
+    out = sfm.run(
+        root / "images", tmp_path / "outputs", matcher=MATCHER, ground_truth=root / "poses.txt"
+    )
+    summary = out["summary"]
+    registered = set(summary["errors"])
+    names = [p.name for p in (root / "images").iterdir()]
+    night = {n for n in names if n.startswith("night_")}
+    assert len(night) == 3 and summary["images"] == 12
+    assert summary["registered"] >= 11
+    assert {n for n in names if n.startswith("photo_")} <= registered
+    assert len(registered & night) >= 2
+    assert max(e["rotation"] for e in summary["errors"].values()) < 1.0  # degrees
+    assert max(e["position"] for e in summary["errors"].values()) < 0.35  # metres
+
+
 def test_retrieval_pairs_of_a_set_among_itself(run, tmp_path):
     # What --pairs retrieval (the default above 30 photos) hands the matcher.
     _, out = run
