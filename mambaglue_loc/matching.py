@@ -268,6 +268,11 @@ def _match_chunk(
     `match_pairs` gets the chunk's pairs in one call (it reuses the work of an image)."""
     dim = getattr(matcher, "descriptor_dim", None)
     features0, features1 = features
+    if not hasattr(matcher, "match_pairs"):
+        device = _device()
+        return [
+            _match_pair(matcher, features0[a], features1[b], a, b, dim, device) for a, b in chunk
+        ]
     results: dict[tuple[str, str], tuple[np.ndarray, np.ndarray]] = {}
     todo = []
     for a, b in chunk:
@@ -276,11 +281,7 @@ def _match_chunk(
             todo.append((a, b))
         else:  # an image without keypoints: nothing to match
             results[(a, b)] = _no_matches(n0)
-    if hasattr(matcher, "match_pairs"):
-        preds = matcher.match_pairs(todo, features0, None if features1 is features0 else features1)
-    else:
-        device = _device()
-        preds = [_call_matcher(matcher, features0[a], features1[b], a, b, device) for a, b in todo]
+    preds = matcher.match_pairs(todo, features0, None if features1 is features0 else features1)
     for (a, b), pred in zip(todo, preds, strict=True):
         results[(a, b)] = _checked_result(pred, a, b, features0[a], features1[b])
     return [results[pair] for pair in chunk]
