@@ -243,7 +243,7 @@ class _ChunkMatcher:
     features come as `{(side, name): arrays}` (side 1 is 0 when both come from one file)."""
 
     def __init__(self, model_conf: dict, side1: int):
-        memory.bound_heap()  # flat peak memory over any number of pairs, in whichever process
+        memory.bound_heap()  # heap blocks reused between pairs, in whichever process
         model_conf = dict(model_conf)
         matcher = get_matcher(model_conf.pop("name"))(model_conf)
         self.matcher = matcher.to(_device()).eval() if hasattr(matcher, "to") else matcher
@@ -256,7 +256,10 @@ class _ChunkMatcher:
             features1 = features0
         else:
             features1 = {b: _writable(shared[(1, b)]) for _, b in chunk}
-        return _match_chunk(self.matcher, chunk, (features0, features1))
+        try:
+            return _match_chunk(self.matcher, chunk, (features0, features1))
+        finally:
+            memory.trim()  # the chunk's free pages back: a flat peak over any number of pairs
 
 
 def _match_chunk(

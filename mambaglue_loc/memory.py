@@ -1,19 +1,21 @@
-"""Keep the C heap of a long matching run bounded (glibc's malloc; a no-op elsewhere).
+"""Keep the C heap of a long matching run small and its reuse fast (glibc's malloc; a no-op
+elsewhere).
 
-Why (issue 41, measured; docs/throughput.md): glibc raises its mmap threshold each time a
-block it had mmapped is freed (the "dynamic mmap threshold", up to 32 MiB). After the first
-2048 x 2048 distance matrix (16 MiB) is freed, every later temporary of that size comes from
-the main heap instead of its own mapping, and that heap fragments and never shrinks: on 300
-random pairs with NN-ratio the main arena held 3148 MiB of which 89 MiB were in use
-(mallinfo2), peak RSS 3414 MiB; with the threshold fixed at 256 KiB the arena stayed at 112 MiB,
-peak 444 MiB.
-Setting M_MMAP_THRESHOLD explicitly turns the dynamic adjustment off (mallopt(3)), so large
-blocks are always mapped and unmapped on free, whatever thread allocates them.
-Why 4 MiB, not lower: a mapping costs page faults each time it is touched afresh. MambaGlue at
-2048 keypoints (1 thread, 5 pairs, CPU time) took 992/889 ms per pair at 256 KiB (98k faults a
-pair) against 779/765 ms with glibc's defaults and 765/809 ms at 4 MiB (31k faults): 4 MiB maps
-the big blocks (NN's 16 MiB distance matrices, attention scores) and leaves the 1-2 MiB
-activations to the heap, which reuses them.
+Why (issue 41, measured; docs/throughput.md): with glibc's defaults the heap fragments and never
+shrinks. Its mmap threshold rises each time a mapped block is freed (up to 32 MiB), so after the
+first 2048 x 2048 distance matrix every later one comes from the main heap, interleaved with
+small long-lived blocks: on 300 random NN-ratio pairs the main arena held 3148 MiB of which
+89 MiB were in use (mallinfo2), peak RSS 3414 MiB.
+
+What this does instead: every block below `HEAP_BLOCK_LIMIT` comes from the heap (no mapping,
+no page faults when a freed block is reused) and free() never trims the heap, so a pair's
+temporaries reuse the memory of the previous pair's; `trim()` between chunks of pairs then
+returns every free page to the system (malloc_trim(0) gives back whole free pages anywhere in
+every arena, not only at the top), which bounds the peak by what one chunk can fragment. The
+first fix (a fixed 4 MiB mmap threshold: big blocks mapped and unmapped each time) bounded the
+peak as well but paid a page fault per 4 KiB of every big temporary: NN-ratio on 1,000 random
+pairs of 160 images took 47.1 s with 8.4 M faults against 31.7 s and 1.4 M with this, peak RSS
+456 against 523 MiB, flat up to 3,000 pairs (469 / 537 MiB).
 """
 
 from __future__ import annotations
@@ -24,26 +26,44 @@ import logging
 
 logger = logging.getLogger(__name__)
 
-M_MMAP_THRESHOLD = -3  # from <malloc.h>
-MMAP_THRESHOLD = 4 * 1024 * 1024  # bytes: blocks this large or larger get their own mapping
+M_TRIM_THRESHOLD, M_MMAP_THRESHOLD = -1, -3  # from <malloc.h>
+HEAP_BLOCK_LIMIT = 256 * 1024 * 1024  # bytes: smaller blocks come from the heap, and are reused
+NEVER_TRIM = 2**31 - 1  # free() leaves the heap's top alone; trim() returns pages instead
 
-_done = False
+_libc: ctypes.CDLL | None = None
+
+
+def _glibc() -> ctypes.CDLL | None:
+    try:
+        libc = ctypes.CDLL(ctypes.util.find_library("c") or "libc.so.6")
+        libc.mallopt.argtypes, libc.mallopt.restype = [ctypes.c_int, ctypes.c_int], ctypes.c_int
+        libc.malloc_trim.argtypes, libc.malloc_trim.restype = [ctypes.c_size_t], ctypes.c_int
+    except (OSError, AttributeError):
+        logger.debug("No glibc mallopt here: the heap is left to the C library's defaults")
+        return None
+    return libc
 
 
 def bound_heap() -> bool:
-    """Fix glibc's mmap threshold at MMAP_THRESHOLD for this process (once); whether it was set.
+    """Set this process's malloc to reuse heap blocks and never trim on free (once); whether
+    it was set. Returns False (and changes nothing) where the C library is not glibc.
 
-    Returns False (and changes nothing) where the C library is not glibc.
+    Setting either option explicitly also turns glibc's dynamic thresholds off (mallopt(3)).
+    Call `trim()` between units of work, or the freed pages stay with the process.
     """
-    global _done
-    if _done:
+    global _libc
+    if _libc is not None:
         return True
-    try:
-        libc = ctypes.CDLL(ctypes.util.find_library("c") or "libc.so.6")
-        mallopt = libc.mallopt
-    except (OSError, AttributeError):
-        logger.debug("No glibc mallopt here: the heap is left to the C library's defaults")
+    libc = _glibc()
+    if libc is None:
         return False
-    mallopt.argtypes, mallopt.restype = [ctypes.c_int, ctypes.c_int], ctypes.c_int
-    _done = mallopt(M_MMAP_THRESHOLD, MMAP_THRESHOLD) == 1
-    return _done
+    if libc.mallopt(M_MMAP_THRESHOLD, HEAP_BLOCK_LIMIT) == 1:
+        if libc.mallopt(M_TRIM_THRESHOLD, NEVER_TRIM) == 1:
+            _libc = libc
+    return _libc is not None
+
+
+def trim() -> None:
+    """Return every free page of the heap to the system (after `bound_heap`; else nothing)."""
+    if _libc is not None:
+        _libc.malloc_trim(0)

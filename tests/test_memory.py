@@ -1,5 +1,6 @@
-"""memory.bound_heap: after it, large blocks get their own mapping even once glibc's dynamic
-threshold would have sent them to the heap (the cause of #41's unbounded peak RSS)."""
+"""memory.bound_heap / trim: after bound_heap a freed big block is reused from the heap (no new
+mapping, so no page faults), and trim returns freed pages to the system, so the resident size
+falls back to what is in use (the two halves of #41's fix for an unbounded, slow peak RSS)."""
 
 import subprocess
 import sys
@@ -18,24 +19,37 @@ class Info(ctypes.Structure):
 
 libc = ctypes.CDLL("libc.so.6")
 libc.mallinfo2.restype = Info
+
+def rss_mib():
+    with open("/proc/self/statm") as f:
+        return int(f.read().split()[1]) * 4096 >> 20
+
 if sys.argv[1] == "bound":
     assert memory.bound_heap() and memory.bound_heap()  # idempotent
-block = np.ones(16 << 20, np.uint8)
-del block  # glibc now raises its mmap threshold to 16 MiB, unless it was fixed
-before = libc.mallinfo2().hblkhd
-block = np.ones(8 << 20, np.uint8)
-print((libc.mallinfo2().hblkhd - before) >> 20)
+keep = [np.ones(1 << 10, np.uint8) for _ in range(1000)]  # small long-lived blocks
+blocks = [np.ones(8 << 20, np.uint8) for _ in range(8)]  # 64 MiB of big temporaries
+mapped = libc.mallinfo2().hblkhd >> 20
+keep += [np.ones(1 << 10, np.uint8) for _ in range(1000)]  # pin the heap's top
+before = rss_mib()
+del blocks
+memory.trim()
+print(mapped, before - rss_mib())
 """
 
 
-def mapped_mib(mode: str) -> int:
+def probe(mode: str) -> tuple[int, int]:
+    """(MiB of the big blocks in their own mappings, MiB of RSS given back after freeing)."""
     out = subprocess.run(
         [sys.executable, "-c", PROBE, mode], capture_output=True, text=True, check=True
     )
-    return int(out.stdout)
+    mapped, released = out.stdout.split()
+    return int(mapped), int(released)
 
 
 @pytest.mark.skipif(not sys.platform.startswith("linux"), reason="glibc's malloc only")
-def test_large_blocks_stay_mapped_after_bound_heap():
-    assert mapped_mib("default") == 0  # the 8 MiB block came from the heap
-    assert mapped_mib("bound") == 8  # its own mapping: unmapped, returned, when freed
+def test_big_blocks_come_from_the_heap_and_trim_returns_them():
+    mapped, released = probe("default")
+    assert mapped == 64  # glibc's defaults: each 8 MiB block is its own mapping
+    mapped, released = probe("bound")
+    assert mapped == 0  # from the heap, where a later block reuses them
+    assert released >= 56  # and trim() returned their pages though the heap's top is in use

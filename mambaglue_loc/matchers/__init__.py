@@ -12,7 +12,7 @@ Optionally, a matcher that can reuse work across the pairs of an image also has
 image name to that image's arrays without the 0/1 suffix (`keypoints` N x 2, `descriptors`
 D x N, ...: what `io.read_features` returns); it returns, in order, what `__call__` returns for
 each pair, up to float rounding. The learned matcher computes each image's first layer once
-(its pairs share it) and keeps it for `cache_images` images (default 32), so the caller should
+(its pairs share it) and keeps it for `cache_images` images (default 64), so the caller should
 keep the pairs of an image close together; errors name the image.
 Lazy entries keep `import mambaglue_loc` free of torch-model code.
 """

@@ -37,7 +37,7 @@ class LearnedMatcher(torch.nn.Module):
         "allow_random_weights": False,  # the untrained model, for tests and baselines
         "precision": "fp32",  # fp32 | bf16 | fp16 | auto
         "compile": False,
-        "cache_images": 32,  # images whose per-image work `match_pairs` keeps (LRU)
+        "cache_images": 64,  # images whose per-image work `match_pairs` keeps (LRU, ~1.5 MB each)
         "model": {},  # model conf overrides: depth_confidence, width_confidence, ...
     }
     required_inputs = ["keypoints0", "descriptors0", "keypoints1", "descriptors1"]
