@@ -32,6 +32,7 @@ import numpy as np
 import torch
 from tqdm import tqdm
 
+from .. import memory
 from ..extractors import SIFT
 from ..io import atomic_output, write_block
 from ..models.mambaglue import FEATURES, PRESETS, WEIGHTS_DIR, MambaGlue
@@ -283,6 +284,7 @@ def benchmark_device(device: str, inputs: dict, conf: dict) -> dict:
                     **agreement(out["matches0"], reference),
                 }
             )
+        memory.trim()
     branches = time_branches(models["mambaglue", "full"], inputs, image_size, device, conf)
     return {"device": device, "rows": rows, "branches": branches, "weights": weights}
 
@@ -494,6 +496,7 @@ def run_benchmark(conf: dict, output: Path, command: str) -> Path:
             raise ValueError(f"Device {device!r} asked for, but CUDA is not available")
     if conf["threads"]:
         torch.set_num_threads(conf["threads"])
+    memory.bound_heap()  # the C heap as match_features runs the model (temporaries reused)
     inputs = build_inputs(conf["sizes"], conf["seed"], conf["image_size"], conf["scene_conf"])
     for device in conf["devices"]:
         with torch.inference_mode():

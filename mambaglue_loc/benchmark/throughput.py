@@ -611,6 +611,12 @@ def main(argv: list[str] | None = None) -> dict:
     parser.add_argument("--memory-pairs", type=int, nargs="+", default=default_conf["memory_pairs"])
     parser.add_argument("--memory-keypoints", type=int, help="MambaGlue's memory rows (2048)")
     parser.add_argument("--pipeline-matchers", nargs="+", default=default_conf["pipeline_matchers"])
+    parser.add_argument(
+        "--pipeline-scenes",
+        nargs="+",
+        choices=["default", "large"],
+        help="default: both (MambaGlue on `large` takes about 20 min)",
+    )
     parser.add_argument("--quick", action="store_true", help="tiny scene, CI-size smoke test")
     parser.add_argument("--fresh", action="store_true", help="ignore finished measurements")
     parser.add_argument(
@@ -632,6 +638,8 @@ def main(argv: list[str] | None = None) -> dict:
         "memory_keypoints": args.memory_keypoints,
         "pipeline_matchers": args.pipeline_matchers,
     }
+    if args.pipeline_scenes:
+        conf["scenes"] = {**default_conf["scenes"], "pipeline": args.pipeline_scenes}
     if args.quick:
         conf.update(quick_conf)
     if args.sections:
