@@ -42,6 +42,16 @@ def test_quick_run_table_and_resume(tmp_path, monkeypatch):
     assert "| mambaglue (this) |" in text and "| this | nn-ratio | 2048 | 40 |" in text
     assert "CPU:" in text and "--quick" in text
 
+    # match agreement (run when a baseline is given): the same checkout twice agrees fully
+    root = throughput.Path(throughput.__file__).resolve().parents[2]
+    pair_file = next((workdir / "pairs").glob("query-tiny-*.json"))
+    checkouts = {k: (root, "x") for k in ("this", "baseline")}
+    conf = {"threads": 1}
+    got = throughput.match_agreement(
+        "nn-ratio", pair_file, throughput.features(workdir, "tiny"), workdir, checkouts, conf
+    )
+    assert got["matched_by_either"] > 0 and got["identical"] == got["matched_by_either"]
+
     def no_worker(*args, **kwargs):
         raise AssertionError("a rerun must take every finished measurement from results.json")
 

@@ -312,7 +312,43 @@ def section_pairs(conf: dict, workdir: Path, results: Results, checkouts: dict) 
         baseline = "baseline" in checkouts
         reference = f"{matcher} (baseline)" if baseline else f"lightglue ({label})"
         rows.append(rate_row(variant, got, reference, runs))
-    return {"scene": name, "threads": conf["threads"], "repeats": conf["repeats"], "rows": rows}
+    agreement = {}
+    if "baseline" in checkouts:
+        for matcher in conf["matchers"]:
+            key = "|".join(["agreement", matcher, *(c[1] for c in checkouts.values()), pfile.name])
+            got = results.get(
+                key, lambda m=matcher: match_agreement(m, pfile, feats, workdir, checkouts, conf)
+            )
+            if got is not None:
+                agreement[matcher] = got
+    return {
+        "scene": name,
+        "threads": conf["threads"],
+        "repeats": conf["repeats"],
+        "rows": rows,
+        "agreement": agreement,
+    }
+
+
+def match_agreement(
+    matcher: str, pair_file: Path, feats: Path, workdir: Path, checkouts: dict, conf: dict
+) -> dict:
+    """How far this checkout's matches are the baseline's: one run of each, then, over all
+    pairs, the keypoints of image 0 matched by either run and the share of them that both
+    match to the same keypoint (issue 41's tolerance: at least 98%)."""
+    files = {}
+    for label, (path, _) in checkouts.items():
+        files[label] = workdir / "matches" / f"agree-{label}-{matcher}.h5"
+        task = match_task(matcher, pair_file, feats, files[label])
+        run_worker({**task, "keep": True}, path, conf["threads"])
+    either = same = 0
+    for name0, name1 in json.loads(pair_file.read_text()):
+        this, base = (io.read_matches(files[k], name0, name1)[0] for k in ("this", "baseline"))
+        this_map, base_map = dict(this.tolist()), dict(base.tolist())
+        matched = this_map.keys() | base_map.keys()
+        either += len(matched)
+        same += sum(this_map.get(i) == base_map.get(i) for i in matched)
+    return {"matched_by_either": either, "identical": same}
 
 
 def ray_support() -> set[str]:
@@ -496,6 +532,14 @@ def render(report: dict) -> str:
             "|---|---|---|---|---|---|---|",
         ]
         lines += [rate_line(r, with_cpu=True) + f" {r['reference']} |" for r in p["rows"]]
+        for matcher, a in p.get("agreement", {}).items():
+            share = a["identical"] / max(a["matched_by_either"], 1)
+            lines += [
+                "",
+                f"Matches of {matcher}, this vs the baseline (one run each): "
+                f"{share:.1%} of the {a['matched_by_either']} keypoints of image 0 matched by "
+                "either run have the same match in both.",
+            ]
     if "ray" in s:
         r = s["ray"]
         lines += ["", "### One process vs Ray workers", ""]
