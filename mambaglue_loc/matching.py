@@ -256,10 +256,7 @@ class _ChunkMatcher:
             features1 = features0
         else:
             features1 = {b: _writable(shared[(1, b)]) for _, b in chunk}
-        try:
-            return _match_chunk(self.matcher, chunk, (features0, features1))
-        finally:
-            memory.trim()  # the chunk's free pages back: a flat peak over any number of pairs
+        return _match_chunk(self.matcher, chunk, (features0, features1))
 
 
 def _match_chunk(
@@ -268,26 +265,22 @@ def _match_chunk(
     """(matches0, scores0) of each pair of `chunk`, given the feature arrays of its images as
     two dicts, image name -> arrays, of the images 0 and the images 1. The one place that
     calls the matcher: the same in this process and in a Ray actor. A matcher with
-    `match_pairs` gets the chunk's pairs in one call (it reuses the work of an image)."""
+    `match_pairs` gets each pair through it (it keeps an image's own work across calls)."""
     dim = getattr(matcher, "descriptor_dim", None)
     features0, features1 = features
-    if not hasattr(matcher, "match_pairs"):
-        device = _device()
-        return [
-            _match_pair(matcher, features0[a], features1[b], a, b, dim, device) for a, b in chunk
-        ]
-    results: dict[tuple[str, str], tuple[np.ndarray, np.ndarray]] = {}
-    todo = []
+    device = _device()
+    results = []
     for a, b in chunk:
-        n0 = _check_pair(features0[a], features1[b], a, b, dim)
-        if n0 is None:
-            todo.append((a, b))
-        else:  # an image without keypoints: nothing to match
-            results[(a, b)] = _no_matches(n0)
-    preds = matcher.match_pairs(todo, features0, None if features1 is features0 else features1)
-    for (a, b), pred in zip(todo, preds, strict=True):
-        results[(a, b)] = _checked_result(pred, a, b, features0[a], features1[b])
-    return [results[pair] for pair in chunk]
+        if not hasattr(matcher, "match_pairs"):
+            results.append(_match_pair(matcher, features0[a], features1[b], a, b, dim, device))
+        elif (n0 := _check_pair(features0[a], features1[b], a, b, dim)) is not None:
+            results.append(_no_matches(n0))  # an image without keypoints: nothing to match
+        else:  # match_pairs keeps an image's own work across calls
+            ref = None if features1 is features0 else features1
+            (pred,) = matcher.match_pairs([(a, b)], features0, ref)
+            results.append(_checked_result(pred, a, b, features0[a], features1[b]))
+        memory.bound()  # a flat peak over any number of pairs (see memory.py)
+    return results
 
 
 def _pairs_to_do(

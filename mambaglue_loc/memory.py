@@ -9,13 +9,16 @@ small long-lived blocks: on 300 random NN-ratio pairs the main arena held 3148 M
 
 What this does instead: every block below `HEAP_BLOCK_LIMIT` comes from the heap (no mapping,
 no page faults when a freed block is reused) and free() never trims the heap, so a pair's
-temporaries reuse the memory of the previous pair's; `trim()` between chunks of pairs then
-returns every free page to the system (malloc_trim(0) gives back whole free pages anywhere in
-every arena, not only at the top), which bounds the peak by what one chunk can fragment. The
-first fix (a fixed 4 MiB mmap threshold: big blocks mapped and unmapped each time) bounded the
-peak as well but paid a page fault per 4 KiB of every big temporary: NN-ratio on 1,000 random
-pairs of 160 images took 47.1 s with 8.4 M faults against 31.7 s and 1.4 M with this, peak RSS
-456 against 523 MiB, flat up to 3,000 pairs (469 / 537 MiB).
+temporaries reuse the memory of the previous pair's. Small blocks carved out of a freed big one
+still make the next big block extend the heap, so the resident size creeps up within a run;
+`bound()` after each pair returns every free page to the system (malloc_trim(0): whole free pages
+anywhere in every arena, not only at the top) once it has grown by `SLACK_MIB` since the last
+time, which bounds the peak at that slack above the size after the last trim, whatever the number
+of pairs. The slack is more than one MambaGlue pair at 2,048 keypoints touches: at 64 MiB it
+trimmed after nearly every pair and faulted 17 k pages a pair back in (64 query pairs: 19.6 s
+against 14.9 s at 256 MiB). The first fix (a fixed 4 MiB mmap threshold: big blocks mapped and
+unmapped each time) bounded the peak as well but paid a page fault per 4 KiB of every big
+temporary (docs/throughput.md has the figures).
 """
 
 from __future__ import annotations
@@ -23,14 +26,18 @@ from __future__ import annotations
 import ctypes
 import ctypes.util
 import logging
+import os
 
 logger = logging.getLogger(__name__)
 
 M_TRIM_THRESHOLD, M_MMAP_THRESHOLD = -1, -3  # from <malloc.h>
 HEAP_BLOCK_LIMIT = 256 * 1024 * 1024  # bytes: smaller blocks come from the heap, and are reused
 NEVER_TRIM = 2**31 - 1  # free() leaves the heap's top alone; trim() returns pages instead
+SLACK_MIB = 256  # growth of the resident size `bound()` lets pass: more than one pair needs
+PAGE_BYTES = os.sysconf("SC_PAGE_SIZE") if hasattr(os, "sysconf") else 4096
 
 _libc: ctypes.CDLL | None = None
+_trimmed_at = 0  # resident MiB after the last trim
 
 
 def _glibc() -> ctypes.CDLL | None:
@@ -65,5 +72,19 @@ def bound_heap() -> bool:
 
 def trim() -> None:
     """Return every free page of the heap to the system (after `bound_heap`; else nothing)."""
+    global _trimmed_at
     if _libc is not None:
         _libc.malloc_trim(0)
+        _trimmed_at = _resident_mib()
+
+
+def bound() -> None:
+    """`trim()` if the resident size grew by more than SLACK_MIB since the last trim: cheap
+    enough to call after every pair (one read of /proc/self/statm)."""
+    if _libc is not None and _resident_mib() > _trimmed_at + SLACK_MIB:
+        trim()
+
+
+def _resident_mib() -> int:
+    with open("/proc/self/statm") as statm:
+        return int(statm.read().split()[1]) * PAGE_BYTES >> 20

@@ -1,6 +1,7 @@
-"""memory.bound_heap / trim: after bound_heap a freed big block is reused from the heap (no new
-mapping, so no page faults), and trim returns freed pages to the system, so the resident size
-falls back to what is in use (the two halves of #41's fix for an unbounded, slow peak RSS)."""
+"""memory.bound_heap / trim / bound: after bound_heap a freed big block is reused from the heap (no
+new mapping, so no page faults), trim returns freed pages to the system, so the resident size
+falls back to what is in use, and bound trims only past its slack (#41's fix for an unbounded,
+slow peak RSS)."""
 
 import subprocess
 import sys
@@ -32,15 +33,17 @@ mapped = libc.mallinfo2().hblkhd >> 20
 keep += [np.ones(1 << 10, np.uint8) for _ in range(1000)]  # pin the heap's top
 before = rss_mib()
 del blocks
-memory.trim()
+getattr(memory, sys.argv[2])()
 print(mapped, before - rss_mib())
 """
 
 
-def probe(mode: str) -> tuple[int, int]:
-    """(MiB of the big blocks in their own mappings, MiB of RSS given back after freeing)."""
+def probe(mode: str, release: str = "trim", mib: int = 64) -> tuple[int, int]:
+    """(MiB of `mib` MiB of big blocks in their own mappings, MiB of RSS given back after
+    freeing them and calling memory.`release`)."""
+    script = PROBE.replace("range(8)", f"range({mib // 8})")
     out = subprocess.run(
-        [sys.executable, "-c", PROBE, mode], capture_output=True, text=True, check=True
+        [sys.executable, "-c", script, mode, release], capture_output=True, text=True, check=True
     )
     mapped, released = out.stdout.split()
     return int(mapped), int(released)
@@ -53,3 +56,12 @@ def test_big_blocks_come_from_the_heap_and_trim_returns_them():
     mapped, released = probe("bound")
     assert mapped == 0  # from the heap, where a later block reuses them
     assert released >= 56  # and trim() returned their pages though the heap's top is in use
+
+
+@pytest.mark.skipif(not sys.platform.startswith("linux"), reason="glibc's malloc only")
+def test_bound_trims_only_past_its_slack():
+    from mambaglue_loc import memory
+
+    assert probe("bound", "bound", 64)[1] < 8  # 64 MiB of growth: kept for the next pair
+    big = memory.SLACK_MIB + 64
+    assert probe("bound", "bound", big)[1] >= big - 8  # past the slack: given back
