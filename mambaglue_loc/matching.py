@@ -268,10 +268,10 @@ def _match_chunk(
     `match_pairs` gets each pair through it (it keeps an image's own work across calls)."""
     dim = getattr(matcher, "descriptor_dim", None)
     features0, features1 = features
-    device = _device()
+    device, per_pair = _device(), not hasattr(matcher, "match_pairs")
     results = []
     for a, b in chunk:
-        if not hasattr(matcher, "match_pairs"):
+        if per_pair:
             results.append(_match_pair(matcher, features0[a], features1[b], a, b, dim, device))
         elif (n0 := _check_pair(features0[a], features1[b], a, b, dim)) is not None:
             results.append(_no_matches(n0))  # an image without keypoints: nothing to match

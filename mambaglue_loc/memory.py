@@ -56,7 +56,8 @@ def bound_heap() -> bool:
     it was set. Returns False (and changes nothing) where the C library is not glibc.
 
     Setting either option explicitly also turns glibc's dynamic thresholds off (mallopt(3)).
-    Call `trim()` between units of work, or the freed pages stay with the process.
+    Call `bound()` after each unit of work (or `trim()`), or the freed pages stay with the
+    process.
     """
     global _libc
     if _libc is not None:
@@ -64,9 +65,9 @@ def bound_heap() -> bool:
     libc = _glibc()
     if libc is None:
         return False
-    if libc.mallopt(M_MMAP_THRESHOLD, HEAP_BLOCK_LIMIT) == 1:
-        if libc.mallopt(M_TRIM_THRESHOLD, NEVER_TRIM) == 1:
-            _libc = libc
+    reuse = libc.mallopt(M_MMAP_THRESHOLD, HEAP_BLOCK_LIMIT) == 1
+    if reuse and libc.mallopt(M_TRIM_THRESHOLD, NEVER_TRIM) == 1:
+        _libc = libc
     return _libc is not None
 
 
