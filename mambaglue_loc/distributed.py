@@ -6,7 +6,9 @@ fails fast, naming the address), then hands `Cluster.map` a factory (picklable, 
 actor to build its extractor or matcher), its tasks (a payload plus the keys of the shared inputs
 it needs, e.g. the images of a chunk of pairs) and `load(key)`, run on the driver. It writes the
 results, which come back in task order, with the writer it already uses: the driver alone
-writes, so the files are those of one process. `ray_address=None` is the plain loop here.
+writes, so the files are those of one process. `ray_address=None` runs the work in this process:
+one worker, or `workers` threads each with its own worker and its share of the cores (on CPU,
+one item per core on one thread each beats one item on all cores: docs/throughput.md).
 
 On Ray each shared input is read once on the driver, `ray.put` once into the object store
 (no shared filesystem is assumed) and released after the last task that needs it. An actor
@@ -17,11 +19,14 @@ Nothing below the steps (matchers, models, io) knows of Ray.
 
 from __future__ import annotations
 
+import collections
 import contextlib
 import logging
 import os
+import queue
 import socket
 from collections.abc import Callable, Hashable, Iterable, Iterator, Sequence
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -96,25 +101,28 @@ class Cluster:
         tasks: Sequence[Task],
         load: Callable[[Hashable], Any],
         *,
-        workers: int = 1,
+        workers: int | None = None,
         threads_per_worker: int | None = None,
         prefetch: Callable[[Callable, list], Iterable[tuple[Task, dict]]] | None = None,
         desc: str = "work",
         unit: str = "item",
     ) -> Iterator[Any]:
         """`work(task.payload, {key: load(key) for key in task.needs})` for each task, in task
-        order, where `work = factory()` is built once per actor (once here without Ray).
+        order, where `work = factory()` is built once per worker.
 
-        On Ray, `workers` actors each take a GPU when the cluster has one, else
-        `threads_per_worker` CPU threads (default: the cluster's CPUs shared out). Without Ray
-        `prefetch(gather, tasks)`, if given, loads a task's inputs ahead of its work.
+        On Ray, `workers` actors (default: one per GPU of the cluster, else one per CPU) each
+        take a GPU when the cluster has one, else `threads_per_worker` CPU threads (default:
+        the cluster's CPUs shared out). Without Ray, `workers` threads here (default: one per
+        core, one in all with a GPU), each with `threads_per_worker` torch and OpenCV threads
+        (default: the cores shared out); `prefetch(gather, tasks)`, if given, loads a task's
+        inputs ahead of its work.
         """
         from tqdm import tqdm
 
-        if workers < 1:
+        if workers is not None and workers < 1:
             raise ValueError(f"workers must be at least 1, got {workers}")
         if self.address is None:
-            results = _run_here(factory, tasks, load, prefetch)
+            results = _run_here(factory, tasks, load, prefetch, workers, threads_per_worker)
         else:
             results = _run_on_ray(factory, tasks, load, workers, threads_per_worker)
         with tqdm(total=sum(t.size for t in tasks), desc=desc, unit=unit) as bar:
@@ -125,7 +133,7 @@ class Cluster:
 
 @contextlib.contextmanager
 def connect(
-    address: str | None, *, workers: int = 1, threads_per_worker: int | None = None
+    address: str | None, *, workers: int | None = None, threads_per_worker: int | None = None
 ) -> Iterator[Cluster]:
     """Connect to the Ray cluster at `address` for the block: `None` = no Ray, `"local"` = a
     cluster started here and shut down after (this machine's CPUs, or `workers` x
@@ -144,7 +152,7 @@ def connect(
     try:
         if address == LOCAL:
             ray.init(
-                num_cpus=max(os.cpu_count() or 1, workers * (threads_per_worker or 1)),
+                num_cpus=max(os.cpu_count() or 1, (workers or 1) * (threads_per_worker or 1)),
                 include_dashboard=False,
                 runtime_env=_runtime_env(),
                 logging_level=logging.WARNING,
@@ -165,15 +173,73 @@ def _describe_resources(resources: dict) -> str:
     return f"{nodes} node(s), {resources.get('CPU', 0):g} CPUs, {resources.get('GPU', 0):g} GPUs"
 
 
-def _run_here(factory, tasks, load, prefetch) -> Iterator[Any]:
-    work = factory()
+def _cores() -> int:
+    return len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count() or 1
+
+
+def _run_here(factory, tasks, load, prefetch, workers, threads) -> Iterator[Any]:
+    """The tasks in this process, on one worker or on `workers` threads with a worker each.
+
+    Why threads: at 2,048 keypoints one MambaGlue pair on both cores of a 2-core machine runs
+    at 1.4x the time of a pair on one core (the fused attention kernel scales poorly), while
+    two pairs side by side, one core each, keep both busy; torch and OpenCV release the GIL
+    in their kernels. Each thread has its own worker (as a Ray actor does), so nothing in a
+    matcher or an extractor has to be thread-safe. Results come back in task order.
+    """
+    import torch
+
+    if workers is None:
+        workers = 1 if torch.cuda.is_available() else _cores()
 
     def gather(task: Task) -> dict:
         return {key: load(key) for key in task.needs}
 
     items = prefetch(gather, list(tasks)) if prefetch else ((t, gather(t)) for t in tasks)
-    for task, shared in items:
-        yield work(task.payload, shared)
+    if workers == 1:
+        with _threads(threads) if threads else contextlib.nullcontext():
+            work = factory()
+            for task, shared in items:
+                yield work(task.payload, shared)
+        return
+    with _threads(threads or max(1, _cores() // workers)):
+        idle: queue.SimpleQueue = queue.SimpleQueue()
+        for _ in range(workers):
+            idle.put(factory())
+
+        def run(task: Task, shared: dict) -> Any:
+            work = idle.get()
+            try:
+                return work(task.payload, shared)
+            finally:
+                idle.put(work)
+
+        pool = ThreadPoolExecutor(workers, thread_name_prefix="worker")
+        pending: collections.deque = collections.deque()
+        try:
+            for task, shared in items:
+                pending.append(pool.submit(run, task, shared))
+                if len(pending) > IN_FLIGHT * workers:
+                    yield pending.popleft().result()
+            while pending:
+                yield pending.popleft().result()
+        finally:
+            pool.shutdown(wait=True, cancel_futures=True)
+
+
+@contextlib.contextmanager
+def _threads(threads: int) -> Iterator[None]:
+    """torch and OpenCV on `threads` threads for the block (process-wide), then as before."""
+    import cv2
+    import torch
+
+    before = torch.get_num_threads(), cv2.getNumThreads()
+    torch.set_num_threads(threads)
+    cv2.setNumThreads(threads)
+    try:
+        yield
+    finally:
+        torch.set_num_threads(before[0])
+        cv2.setNumThreads(before[1])
 
 
 def _limit_threads(threads: int) -> None:
@@ -213,6 +279,7 @@ def _run_on_ray(factory, tasks, load, workers, threads_per_worker) -> Iterator[A
     ray = _import_ray()
     resources = ray.cluster_resources()
     cpus, gpus = resources.get("CPU", 0), resources.get("GPU", 0)
+    workers = workers or max(1, int(gpus) or int(cpus))
     threads = threads_per_worker or max(1, int(cpus // workers))
     if threads * workers > cpus:
         raise ValueError(

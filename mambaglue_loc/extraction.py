@@ -123,15 +123,16 @@ def extract_features(
     as_half: bool = True,
     overwrite: bool = False,
     ray_address: str | None = None,
-    workers: int = 1,
+    workers: int | None = None,
     threads_per_worker: int | None = None,
 ) -> Path:
     """Extract local features of the images below `image_dir` (or of `image_list`).
 
     Writes `feature_path`, by default `export_dir/<conf output>.h5`, one group per image,
     skipping images already in the file unless `overwrite`. Returns the features path.
-    `ray_address` spreads chunks of images over `workers` Ray actors (their bytes travel
-    through the object store; mambaglue_loc.distributed); the file is that of one process.
+    Chunks of images run on `workers` threads of this process (default: one per core), or
+    with `ray_address` on Ray actors (their bytes travel through the object store;
+    mambaglue_loc.distributed); the file is that of one worker.
     """
     conf = resolve("extractors", conf)
     if "model" not in conf:

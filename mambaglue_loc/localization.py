@@ -233,7 +233,7 @@ def main(
     basenames: bool = True,
     overwrite: bool = False,
     ray_address: str | None = None,
-    workers: int = 1,
+    workers: int | None = None,
     threads_per_worker: int | None = None,
 ) -> Path:
     """Localize every query of the query list(s); writes `results` and `<results>_logs.json`.
@@ -241,8 +241,9 @@ def main(
     `features` holds the keypoints of the queries; `matches` the query-db matches of the pairs
     in `retrieval`. Result names are the basenames of the query names (Aachen's submission
     format) unless `basenames=False`. Skipped when `results` exists, unless `overwrite`.
-    `ray_address` spreads the queries' PnP over `workers` Ray actors; the correspondences are
-    gathered on the driver, which writes the same files as one process.
+    The queries' PnP runs on `workers` threads of this process (default: one per core), or
+    with `ray_address` on Ray actors; the correspondences are gathered on the driver, which
+    writes the same files as one worker.
     """
     results = Path(results)
     log_path = results.with_name(results.name + "_logs.json")

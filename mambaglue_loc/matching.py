@@ -45,6 +45,25 @@ def dedupe_pairs(pairs: Sequence[tuple[str, str]]) -> list[tuple[str, str]]:
     return out
 
 
+def chunk_pairs(pairs: list[tuple[str, str]], size: int | None = None) -> list[list]:
+    """Consecutive pairs in chunks of `size` (default CHUNK_SIZE) to 2 x `size`, cut where
+    image 0 changes once half a chunk is full: the pairs of one image (a query's retrieval list)
+    then go to one worker, whose cache encodes that image once."""
+    size = size or CHUNK_SIZE
+    chunks: list[list] = []
+    for pair in pairs:
+        current = chunks[-1] if chunks else None
+        if (
+            current is None
+            or len(current) >= 2 * size
+            or (len(current) >= max(1, size // 2) and pair[0] != current[-1][0])
+        ):
+            chunks.append([pair])
+        else:
+            current.append(pair)
+    return chunks
+
+
 def _default_matches_path(
     export_dir: Path, features: Path, conf: dict, pairs: str | Path | Sequence[tuple[str, str]]
 ) -> Path:
@@ -143,7 +162,7 @@ def match_features(
     features_ref: str | Path | None = None,
     overwrite: bool = False,
     ray_address: str | None = None,
-    workers: int = 1,
+    workers: int | None = None,
     threads_per_worker: int | None = None,
 ) -> Path:
     """Match the features of each pair (image 0 from `features`, image 1 from `features_ref`
@@ -152,9 +171,10 @@ def match_features(
 
     A pair and its reverse are matched once; pairs already in the file are skipped unless
     `overwrite`. Every image is checked to be in its features file before anything is matched.
-    `ray_address` (None: this process; "local", "auto", "host:6379", "ray://host:10001")
-    spreads the chunks of pairs over `workers` Ray actors (mambaglue_loc.distributed); the
-    file is the same as from one process.
+    Chunks of pairs run side by side on `workers` (mambaglue_loc.distributed): threads of
+    this process (default: one per core, each on one torch thread; one with a GPU), or with
+    `ray_address` ("local", "auto", "host:6379", "ray://host:10001") Ray actors. The file is
+    the same as from one worker.
     """
     conf = resolve("matchers", conf)
     if "model" not in conf or "name" not in conf["model"]:
@@ -202,7 +222,7 @@ def match_features(
                 num_keypoints[key] = len(feats["keypoints"])
                 return feats
 
-            chunks = [todo[i : i + CHUNK_SIZE] for i in range(0, len(todo), CHUNK_SIZE)]
+            chunks = chunk_pairs(todo)
             tasks = [
                 distributed.Task(
                     chunk,

@@ -111,8 +111,9 @@ def _run(
 ) -> dict[str, Any]:
     """Run the whole flow; returns the paths it wrote, the timings and (synthetic) the recall.
 
-    With `ray` (an address or "local", docs/scaling.md) extraction, matching and localization
-    run on `workers` Ray actors over one connection; triangulation stays here, in pycolmap.
+    Extraction, matching and localization run on `workers` threads (default: one per core),
+    or with `ray` (an address or "local", docs/scaling.md) on Ray actors over one connection;
+    triangulation stays here, in pycolmap.
     """
     conf = merge(load_preset("pipelines", "aachen"), conf)
     overrides = {"extractor": extractor, "num_covis": num_covis, "num_loc": num_loc}
@@ -341,7 +342,12 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
     parser.add_argument(
         "--ray", default=defaults["ray"], help='Ray cluster: "local", "auto", host:6379, ray://...'
     )
-    parser.add_argument("--workers", type=int, default=defaults["workers"], help="Ray actors")
+    parser.add_argument(
+        "--workers",
+        type=int,
+        default=defaults["workers"],
+        help="threads of this process (default: one per core), or Ray actors with --ray",
+    )
     args = parser.parse_args(argv)
     return run(
         args.matcher,

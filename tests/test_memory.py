@@ -28,8 +28,9 @@ def rss_mib():
 if sys.argv[1] == "bound":
     assert memory.bound_heap() and memory.bound_heap()  # idempotent
 keep = [np.ones(1 << 10, np.uint8) for _ in range(1000)]  # small long-lived blocks
+already = libc.mallinfo2().hblkhd  # blocks the imports mapped
 blocks = [np.ones(8 << 20, np.uint8) for _ in range(8)]  # 64 MiB of big temporaries
-mapped = libc.mallinfo2().hblkhd >> 20
+mapped = (libc.mallinfo2().hblkhd - already) >> 20
 keep += [np.ones(1 << 10, np.uint8) for _ in range(1000)]  # pin the heap's top
 before = rss_mib()
 del blocks

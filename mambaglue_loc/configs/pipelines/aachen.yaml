@@ -17,5 +17,5 @@ localization:
 synthetic:                 # the scene generated when no --dataset is given
   seed: 0
 ray: null                  # Ray cluster for features, matching, localization: local, auto, host:6379
-workers: 1                 # Ray actors (each a GPU if the cluster has them, else its share of CPUs)
+workers: null              # side by side: threads here (null: one per core), or Ray actors with ray
 visualize: 3               # with --visualize: PNGs of this many day and night queries

@@ -1,0 +1,125 @@
+"""Workers in this process (`distributed.Cluster(None).map` with `workers` > 1): results in
+task order, one worker object per thread, the thread count set for the block and restored,
+errors raised on the caller, and the matches file the same as from one worker."""
+
+import itertools
+import threading
+import time
+
+import h5py
+import numpy as np
+import pytest
+import torch
+from feature_images import write_scene_images
+
+from mambaglue_loc import distributed, extraction
+from mambaglue_loc.extraction import extract_features
+from mambaglue_loc.matching import chunk_pairs, match_features
+
+
+class _Recorder:
+    """A worker that says which instance and thread ran each task, and the torch threads."""
+
+    built: list["_Recorder"] = []
+
+    def __init__(self):
+        self.busy = False
+        _Recorder.built.append(self)
+
+    def __call__(self, payload, shared):
+        if payload == "fail":
+            raise ValueError("task fails")
+        if self.busy:
+            raise AssertionError("one worker object ran two tasks at once")
+        self.busy = True
+        time.sleep(0.01)  # long enough for every thread to take tasks
+        self.busy = False
+        return payload, shared["x"], id(self), threading.get_ident(), torch.get_num_threads()
+
+
+def _tasks(n):
+    return [distributed.Task(i, needs=("x",)) for i in range(n)]
+
+
+def test_threads_keep_order_and_own_their_worker():
+    _Recorder.built = []
+    before = torch.get_num_threads()
+    out = list(
+        distributed.Cluster(None).map(
+            _Recorder, _tasks(24), lambda key: 7, workers=3, threads_per_worker=1
+        )
+    )
+    assert [o[0] for o in out] == list(range(24)) and {o[1] for o in out} == {7}
+    assert len(_Recorder.built) == 3
+    assert {o[2] for o in out} <= {id(w) for w in _Recorder.built}
+    assert len({o[2] for o in out}) > 1 and len({o[3] for o in out}) > 1
+    assert {o[4] for o in out} == {1}
+    assert torch.get_num_threads() == before
+
+
+def test_an_error_in_a_task_reaches_the_caller_and_restores_threads():
+    before = torch.get_num_threads()
+    tasks = _tasks(6) + [distributed.Task("fail", needs=("x",))] + _tasks(6)
+    results = distributed.Cluster(None).map(
+        _Recorder, tasks, lambda key: 0, workers=2, threads_per_worker=1
+    )
+    got = []
+    with pytest.raises(ValueError, match="task fails"):
+        for result in results:
+            got.append(result[0])
+    assert got == list(range(6))
+    assert torch.get_num_threads() == before
+
+
+def test_bad_worker_count():
+    with pytest.raises(ValueError, match="at least 1"):
+        list(distributed.Cluster(None).map(_Recorder, _tasks(2), lambda key: 0, workers=0))
+
+
+@pytest.fixture(scope="module")
+def scene(tmp_path_factory):
+    root = tmp_path_factory.mktemp("scene")
+    write_scene_images(root / "images", num_scenes=2)
+    features = extract_features("sift", root / "images", root)
+    pairs = list(itertools.combinations(extraction.list_image_names(root / "images"), 2))
+    return features, pairs
+
+
+def _contents(path):
+    with h5py.File(path, "r") as f:
+        return {name: np.asarray(item) for name, item in _walk(f) if isinstance(item, h5py.Dataset)}
+
+
+def _walk(group, prefix=""):
+    for name, item in group.items():
+        yield prefix + name, item
+        if isinstance(item, h5py.Group):
+            yield from _walk(item, prefix + name + "/")
+
+
+@pytest.mark.parametrize("conf", ["mambaglue", "nn-ratio"])
+def test_match_features_on_threads_writes_the_one_worker_file(scene, tmp_path, conf):
+    """Both runs on one torch thread per worker: the same arithmetic, so the same bytes."""
+    features, pairs = scene
+    one = match_features(
+        conf, pairs, features, matches=tmp_path / "one.h5", workers=1, threads_per_worker=1
+    )
+    two = match_features(
+        conf, pairs, features, matches=tmp_path / "two.h5", workers=2, threads_per_worker=1
+    )
+    a, b = _contents(one), _contents(two)
+    assert a.keys() == b.keys() and len(a) == 2 * len(pairs)
+    for key in a:
+        np.testing.assert_array_equal(a[key], b[key], err_msg=key)
+    assert sum(int((m > -1).sum()) for k, m in a.items() if k.endswith("matches0")) > 100
+
+
+def test_chunks_keep_an_image_0_together():
+    queries = [(f"query{i}", f"db{j}") for i in range(3) for j in range(20)]
+    assert [len(c) for c in chunk_pairs(queries, 16)] == [20, 20, 20]
+    assert all(len({a for a, _ in c}) == 1 for c in chunk_pairs(queries, 16))
+    small = [(f"query{i}", f"db{j}") for i in range(6) for j in range(5)]
+    assert [len(c) for c in chunk_pairs(small, 16)] == [10, 10, 10]  # merged past half a chunk
+    one = [("query", f"db{j}") for j in range(70)]
+    assert [len(c) for c in chunk_pairs(one, 16)] == [32, 32, 6]  # never over two chunks
+    assert [p for c in chunk_pairs(small, 4) for p in c] == small
