@@ -173,7 +173,8 @@ def _describe_resources(resources: dict) -> str:
     return f"{nodes} node(s), {resources.get('CPU', 0):g} CPUs, {resources.get('GPU', 0):g} GPUs"
 
 
-def _cores() -> int:
+def cores() -> int:
+    """The cores this process may run on."""
     return len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count() or 1
 
 
@@ -183,13 +184,14 @@ def _run_here(factory, tasks, load, prefetch, workers, threads) -> Iterator[Any]
     Why threads: at 2,048 keypoints one MambaGlue pair on both cores of a 2-core machine runs
     at 1.4x the time of a pair on one core (the fused attention kernel scales poorly), while
     two pairs side by side, one core each, keep both busy; torch and OpenCV release the GIL
-    in their kernels. Each thread has its own worker (as a Ray actor does), so nothing in a
-    matcher or an extractor has to be thread-safe. Results come back in task order.
+    in their kernels. Each thread has its own worker (as a Ray actor does), unless the worker
+    says it is `thread_safe`: then the threads share it (a matcher and its cache of encoded
+    images). Results come back in task order.
     """
     import torch
 
     if workers is None:
-        workers = 1 if torch.cuda.is_available() else _cores()
+        workers = 1 if torch.cuda.is_available() else cores()
 
     def gather(task: Task) -> dict:
         return {key: load(key) for key in task.needs}
@@ -201,10 +203,12 @@ def _run_here(factory, tasks, load, prefetch, workers, threads) -> Iterator[Any]
             for task, shared in items:
                 yield work(task.payload, shared)
         return
-    with _threads(threads or max(1, _cores() // workers)):
+    with _threads(threads or max(1, cores() // workers)):
         idle: queue.SimpleQueue = queue.SimpleQueue()
-        for _ in range(workers):
-            idle.put(factory())
+        first = factory()
+        shared_work = getattr(first, "thread_safe", False)
+        for i in range(workers):
+            idle.put(first if shared_work or i == 0 else factory())
 
         def run(task: Task, shared: dict) -> Any:
             work = idle.get()

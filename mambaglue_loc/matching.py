@@ -268,6 +268,7 @@ class _ChunkMatcher:
         matcher = get_matcher(model_conf.pop("name"))(model_conf)
         self.matcher = matcher.to(_device()).eval() if hasattr(matcher, "to") else matcher
         self.side1 = side1
+        self.thread_safe = getattr(matcher, "thread_safe", False)  # then threads share it
 
     def __call__(self, chunk: list[tuple[str, str]], shared: dict) -> list:
         features0 = {a: _writable(shared[(0, a)]) for a, _ in chunk}

@@ -12,9 +12,10 @@ import pytest
 import torch
 from feature_images import write_scene_images
 
-from mambaglue_loc import distributed, extraction
+from mambaglue_loc import distributed, extraction, matching
 from mambaglue_loc.extraction import extract_features
 from mambaglue_loc.matching import chunk_pairs, match_features
+from mambaglue_loc.models.mambaglue import MambaGlue
 
 
 class _Recorder:
@@ -55,6 +56,35 @@ def test_threads_keep_order_and_own_their_worker():
     assert len({o[2] for o in out}) > 1 and len({o[3] for o in out}) > 1
     assert {o[4] for o in out} == {1}
     assert torch.get_num_threads() == before
+
+
+class _SharedRecorder:
+    """A worker that says it is thread-safe: the threads share one, and call it at once."""
+
+    thread_safe = True
+    built = 0
+
+    def __init__(self):
+        _SharedRecorder.built += 1
+        self.running, self.most = 0, 0
+        self.lock = threading.Lock()
+
+    def __call__(self, payload, shared):
+        with self.lock:
+            self.running += 1
+            self.most = max(self.most, self.running)
+        time.sleep(0.02)
+        with self.lock:
+            self.running -= 1
+        return payload, self
+
+
+def test_a_thread_safe_worker_is_shared():
+    _SharedRecorder.built = 0
+    out = list(distributed.Cluster(None).map(_SharedRecorder, _tasks(12), lambda key: 0, workers=3))
+    assert [o[0] for o in out] == list(range(12))
+    assert _SharedRecorder.built == 1 and len({id(o[1]) for o in out}) == 1
+    assert out[0][1].most > 1  # the threads ran it side by side
 
 
 def test_an_error_in_a_task_reaches_the_caller_and_restores_threads():
@@ -98,9 +128,18 @@ def _walk(group, prefix=""):
 
 
 @pytest.mark.parametrize("conf", ["mambaglue", "nn-ratio"])
-def test_match_features_on_threads_writes_the_one_worker_file(scene, tmp_path, conf):
-    """Both runs on one torch thread per worker: the same arithmetic, so the same bytes."""
+def test_match_features_on_threads_writes_the_one_worker_file(scene, tmp_path, conf, monkeypatch):
+    """Both runs on one torch thread per worker: the same arithmetic, so the same bytes. The
+    threads share one matcher, whose cache encodes each image once."""
     features, pairs = scene
+    monkeypatch.setattr(matching, "CHUNK_SIZE", 2)  # several chunks, run side by side
+    encoded = []
+    encode = MambaGlue.encode
+    monkeypatch.setattr(
+        MambaGlue,
+        "encode",
+        lambda self, image, name: encoded.append(name) or encode(self, image, name),
+    )
     one = match_features(
         conf, pairs, features, matches=tmp_path / "one.h5", workers=1, threads_per_worker=1
     )
@@ -112,6 +151,9 @@ def test_match_features_on_threads_writes_the_one_worker_file(scene, tmp_path, c
     for key in a:
         np.testing.assert_array_equal(a[key], b[key], err_msg=key)
     assert sum(int((m > -1).sum()) for k, m in a.items() if k.endswith("matches0")) > 100
+    if conf == "mambaglue":  # each image once per run (the cache holds them all)
+        images = {name for pair in pairs for name in pair}
+        assert sorted(encoded) == sorted(2 * list(images))
 
 
 def test_chunks_keep_an_image_0_together():

@@ -16,6 +16,7 @@ from __future__ import annotations
 import collections
 import hashlib
 import logging
+import threading
 from collections.abc import Mapping, Sequence
 
 import numpy as np
@@ -30,6 +31,7 @@ IMAGE_KEYS = ("keypoints", "descriptors", "image_size", "scales", "oris")  # wha
 
 
 class LearnedMatcher(torch.nn.Module):
+    thread_safe = True  # several threads may call it at once: the cache is locked
     default_conf = {
         "preset": "mambaglue",  # mambaglue | lightglue
         "features": "sift",  # the shipped weight set, e.g. weights/mambaglue_sift.pth
@@ -76,6 +78,7 @@ class LearnedMatcher(torch.nn.Module):
         self._cache: collections.OrderedDict[tuple[int, str], tuple[bytes, dict]] = (
             collections.OrderedDict()
         )
+        self._cache_lock = threading.Lock()
 
     @torch.inference_mode()
     def forward(self, data: dict[str, torch.Tensor]) -> dict[str, torch.Tensor]:
@@ -127,16 +130,17 @@ class LearnedMatcher(torch.nn.Module):
             digest.update(np.ascontiguousarray(_numpy(feats[k])))
         key, digest = (side, name), digest.digest()
         cache = self._cache
-        if key in cache and cache[key][0] == digest:
+        with self._cache_lock:  # held while encoding too: threads never encode an image twice
+            if key in cache and cache[key][0] == digest:
+                cache.move_to_end(key)
+                return cache[key][1]
+            image = self._image({k: torch.as_tensor(feats[k]) for k in present}, "")
+            with autocast(self.device, self.conf["precision"]):
+                encoded = self.net.encode(image, name)
+            cache[key] = (digest, encoded)
             cache.move_to_end(key)
-            return cache[key][1]
-        image = self._image({k: torch.as_tensor(feats[k]) for k in present}, "")
-        with autocast(self.device, self.conf["precision"]):
-            encoded = self.net.encode(image, name)
-        cache[key] = (digest, encoded)
-        cache.move_to_end(key)
-        while len(cache) > self.conf["cache_images"]:
-            cache.popitem(last=False)
+            while len(cache) > self.conf["cache_images"]:
+                cache.popitem(last=False)
         return encoded
 
     def _image(self, data: Mapping[str, torch.Tensor], suffix: str) -> dict[str, torch.Tensor]:

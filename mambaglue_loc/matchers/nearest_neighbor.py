@@ -46,6 +46,7 @@ class NearestNeighbor:
     default_conf = {"mutual_check": True, "ratio_threshold": None, "distance_threshold": None}
     required_inputs = ["descriptors0", "descriptors1"]
     descriptor_dim = None  # any, both images must agree
+    thread_safe = True  # no state: threads may share it
 
     def __init__(self, conf: dict | None = None):
         unknown = set(conf or {}) - set(self.default_conf)

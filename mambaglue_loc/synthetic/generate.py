@@ -14,12 +14,14 @@ import json
 import logging
 import os
 import shutil
+from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 
 import cv2
 import numpy as np
 from tqdm import tqdm
 
+from ..distributed import cores
 from .render import default_render_conf, intrinsics, render_view, view_is_valid
 from .scene import (
     build_scene,
@@ -212,11 +214,16 @@ def generate_scene(output_dir: str | Path, seed: int = 0, **conf) -> Path:
     if not summary.exists():  # so that a rerun with other settings is caught
         _atomic_text(summary, [json.dumps(settings)])
     K = intrinsics(conf["width"], conf["height"], conf["focal"])
-    todo = [(kind, *camera) for kind in KINDS for camera in cameras[kind]]
-    for k, (kind, name, R, t) in enumerate(tqdm(todo, desc="synthetic", leave=False)):
-        image_path = root / "images_upright" / name
-        if image_path.exists() and depth_path(root, name).exists():
-            continue
+    todo = [
+        (k, kind, name, R, t)
+        for k, (kind, name, R, t) in enumerate(
+            (kind, *camera) for kind in KINDS for camera in cameras[kind]
+        )
+        if not ((root / "images_upright" / name).exists() and depth_path(root, name).exists())
+    ]
+
+    def render(item: tuple) -> None:
+        k, kind, name, R, t = item  # k: the view's own random stream, whatever the threads
         rng = np.random.default_rng(np.random.SeedSequence([seed, 3, k]))
         image, depth = render_view(
             scene,
@@ -230,7 +237,12 @@ def generate_scene(output_dir: str | Path, seed: int = 0, **conf) -> Path:
         )
         _atomic_npy(depth_path(root, name), depth.astype(np.float16))
         ok, buf = cv2.imencode(".jpg", image[..., ::-1], [cv2.IMWRITE_JPEG_QUALITY, 95])
-        _atomic_bytes(image_path, buf.tobytes())
+        _atomic_bytes(root / "images_upright" / name, buf.tobytes())
+
+    # Views on one thread per core: numpy and OpenCV release the GIL in their kernels.
+    with ThreadPoolExecutor(cores()) as pool:
+        for _ in tqdm(pool.map(render, todo), total=len(todo), desc="synthetic", leave=False):
+            pass
     every = [c for kind in KINDS for c in cameras[kind]]
     queries = cameras["day"] + cameras["night"]
     _atomic_text(
