@@ -14,9 +14,13 @@ still make the next big block extend the heap, so the resident size creeps up wi
 `bound()` after each pair returns every free page to the system (malloc_trim(0): whole free pages
 anywhere in every arena, not only at the top) once it has grown by `SLACK_MIB` since the last
 time, which bounds the peak at that slack above the size after the last trim, whatever the number
-of pairs. The slack is more than one MambaGlue pair at 2,048 keypoints touches: at 64 MiB it
-trimmed after nearly every pair and faulted 17 k pages a pair back in (64 query pairs: 19.6 s
-against 14.9 s at 256 MiB). The first fix (a fixed 4 MiB mmap threshold: big blocks mapped and
+of pairs. The slack, 128 MiB: with pairs side by side on worker threads the high-water mark
+keeps growing (two pairs' temporaries coincide now and then), and at 256 MiB NN-ratio's peak went
+from 695 MiB at 1,000 random pairs to 957 at 10,000; at 128 MiB it was 863 and 833 MiB at 1,000
+and 3,000, and MambaGlue's query pairs ran as fast (80 pairs, 2 threads: 3.98-4.13 pairs/s
+against 3.77-3.90 at 256 MiB). At 64 MiB, on one thread, it trimmed after nearly every MambaGlue
+pair and faulted 17 k pages a pair back in (64 query pairs: 19.6 s against 14.9 s at 256 MiB).
+The first fix (a fixed 4 MiB mmap threshold: big blocks mapped and
 unmapped each time) bounded the peak as well but paid a page fault per 4 KiB of every big
 temporary (docs/throughput.md has the figures).
 """
@@ -33,7 +37,7 @@ logger = logging.getLogger(__name__)
 M_TRIM_THRESHOLD, M_MMAP_THRESHOLD = -1, -3  # from <malloc.h>
 HEAP_BLOCK_LIMIT = 256 * 1024 * 1024  # bytes: smaller blocks come from the heap, and are reused
 NEVER_TRIM = 2**31 - 1  # free() leaves the heap's top alone; trim() returns pages instead
-SLACK_MIB = 256  # growth of the resident size `bound()` lets pass: more than one pair needs
+SLACK_MIB = 128  # growth of the resident size `bound()` lets pass: about one pair's temporaries
 PAGE_BYTES = os.sysconf("SC_PAGE_SIZE") if hasattr(os, "sysconf") else 4096
 
 _libc: ctypes.CDLL | None = None
@@ -59,7 +63,7 @@ def bound_heap() -> bool:
     Call `bound()` after each unit of work (or `trim()`), or the freed pages stay with the
     process.
     """
-    global _libc
+    global _libc, _trimmed_at
     if _libc is not None:
         return True
     libc = _glibc()
@@ -67,7 +71,7 @@ def bound_heap() -> bool:
         return False
     reuse = libc.mallopt(M_MMAP_THRESHOLD, HEAP_BLOCK_LIMIT) == 1
     if reuse and libc.mallopt(M_TRIM_THRESHOLD, NEVER_TRIM) == 1:
-        _libc = libc
+        _libc, _trimmed_at = libc, _resident_mib()  # the slack counts from here
     return _libc is not None
 
 
