@@ -6,13 +6,12 @@ import itertools
 import threading
 import time
 
-import h5py
-import numpy as np
 import pytest
 import torch
 from feature_images import write_scene_images
+from h5_files import assert_same_files
 
-from mambaglue_loc import distributed, extraction, matching
+from mambaglue_loc import distributed, extraction, io, matching
 from mambaglue_loc.extraction import extract_features
 from mambaglue_loc.matching import chunk_pairs, match_features
 from mambaglue_loc.models.mambaglue import MambaGlue
@@ -115,18 +114,6 @@ def scene(tmp_path_factory):
     return features, pairs
 
 
-def _contents(path):
-    with h5py.File(path, "r") as f:
-        return {name: np.asarray(item) for name, item in _walk(f) if isinstance(item, h5py.Dataset)}
-
-
-def _walk(group, prefix=""):
-    for name, item in group.items():
-        yield prefix + name, item
-        if isinstance(item, h5py.Group):
-            yield from _walk(item, prefix + name + "/")
-
-
 @pytest.mark.parametrize("conf", ["mambaglue", "nn-ratio"])
 def test_match_features_on_threads_writes_the_one_worker_file(scene, tmp_path, conf, monkeypatch):
     """Both runs on one torch thread per worker: the same arithmetic, so the same bytes. The
@@ -146,11 +133,8 @@ def test_match_features_on_threads_writes_the_one_worker_file(scene, tmp_path, c
     two = match_features(
         conf, pairs, features, matches=tmp_path / "two.h5", workers=2, threads_per_worker=1
     )
-    a, b = _contents(one), _contents(two)
-    assert a.keys() == b.keys() and len(a) == 2 * len(pairs)
-    for key in a:
-        np.testing.assert_array_equal(a[key], b[key], err_msg=key)
-    assert sum(int((m > -1).sum()) for k, m in a.items() if k.endswith("matches0")) > 100
+    assert_same_files(one, two)
+    assert sum(len(io.read_matches(one, *pair)[0]) for pair in pairs) > 100  # every pair there
     if conf == "mambaglue":  # each image once per run (the cache holds them all)
         images = {name for pair in pairs for name in pair}
         assert sorted(encoded) == sorted(2 * list(images))
