@@ -181,9 +181,9 @@ def cores() -> int:
 def _run_here(factory, tasks, load, prefetch, workers, threads) -> Iterator[Any]:
     """The tasks in this process, on one worker or on `workers` threads with a worker each.
 
-    Why threads: at 2,048 keypoints one MambaGlue pair on both cores of a 2-core machine runs
-    at 1.4x the time of a pair on one core (the fused attention kernel scales poorly), while
-    two pairs side by side, one core each, keep both busy; torch and OpenCV release the GIL
+    Why threads: at 2,048 keypoints one MambaGlue pair on both cores of a 2-core machine is
+    only 1.4x as fast as on one core (the fused attention kernel scales poorly), while two
+    pairs side by side, one core each, keep both busy; torch and OpenCV release the GIL
     in their kernels. Each thread has its own worker (as a Ray actor does), unless the worker
     says it is `thread_safe`: then the threads share it (a matcher and its cache of encoded
     images). Results come back in task order.

@@ -214,16 +214,15 @@ def generate_scene(output_dir: str | Path, seed: int = 0, **conf) -> Path:
     if not summary.exists():  # so that a rerun with other settings is caught
         _atomic_text(summary, [json.dumps(settings)])
     K = intrinsics(conf["width"], conf["height"], conf["focal"])
-    todo = [
+    views = [(kind, *camera) for kind in KINDS for camera in cameras[kind]]
+    todo = [  # k: each view's own random stream, whichever thread renders it
         (k, kind, name, R, t)
-        for k, (kind, name, R, t) in enumerate(
-            (kind, *camera) for kind in KINDS for camera in cameras[kind]
-        )
+        for k, (kind, name, R, t) in enumerate(views)
         if not ((root / "images_upright" / name).exists() and depth_path(root, name).exists())
     ]
 
     def render(item: tuple) -> None:
-        k, kind, name, R, t = item  # k: the view's own random stream, whatever the threads
+        k, kind, name, R, t = item
         rng = np.random.default_rng(np.random.SeedSequence([seed, 3, k]))
         image, depth = render_view(
             scene,
