@@ -7,10 +7,13 @@ switched off.
 
 from __future__ import annotations
 
+import contextlib
 from functools import lru_cache
 from pathlib import Path
 
 import torch
+
+from .models.attention import bf16_dot_products
 
 PRECISIONS = ("fp32", "bf16", "fp16", "auto")
 
@@ -24,13 +27,17 @@ def cpu_has_bf16() -> bool:
     return "avx512_bf16" in flags or "amx_bf16" in flags
 
 
-def autocast(device: torch.device | str, precision: str) -> torch.autocast:
-    """fp32 | bf16 (CUDA, or a CPU with native bf16) | fp16 (CUDA) | auto (fp16 on CUDA)."""
+def autocast(device: torch.device | str, precision: str) -> contextlib.AbstractContextManager:
+    """fp32 | bf16 (autocast: CUDA, or a CPU with native bf16) | fp16 (autocast, CUDA) | auto:
+    fp16 autocast on CUDA; on the CPU fp32, but for attention's dot products in bf16 where the
+    CPU has AVX-512-BF16 (`models/attention.py`: no autocast, which rounds every layer)."""
     if precision not in PRECISIONS:
         raise ValueError(f"precision must be one of {PRECISIONS}, got {precision!r}")
     device = torch.device(device)
     if precision == "auto":
-        precision = "fp16" if device.type == "cuda" else "fp32"
+        if device.type != "cuda":
+            return bf16_dot_products()
+        precision = "fp16"
     if precision == "fp16" and device.type == "cuda":
         return torch.autocast("cuda", dtype=torch.float16)
     if precision == "bf16" and (device.type == "cuda" or cpu_has_bf16()):

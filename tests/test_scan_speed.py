@@ -72,16 +72,16 @@ def test_both_paths_agree():
 @pytest.fixture
 def fresh_loader():
     """The loader decides once per process: forget that decision before and after the test."""
-    native._load.cache_clear()
+    native.clear()
     yield
-    native._load.cache_clear()
+    native.clear()
 
 
 @pytest.fixture
 def kernel():
     if os.environ.get("MAMBAGLUE_NATIVE") == "0" or native._compiler() is None:
         pytest.skip("no native scan here: MAMBAGLUE_NATIVE=0 or no C compiler")
-    kernel = native.load()
+    kernel = native.scan()
     assert kernel is not None, "a C compiler is here, yet the native scan did not build"
     return kernel
 
@@ -120,7 +120,7 @@ def test_native_scan_leaves_denormals_on(kernel):
 
 def test_native_library_is_cached_under_xdg_cache_home(kernel, fresh_loader, tmp_path, monkeypatch):
     monkeypatch.setenv("XDG_CACHE_HOME", str(tmp_path))
-    assert native.load() is not None
+    assert native.scan() is not None
     assert [p.suffix for p in (tmp_path / "mambaglue_loc").iterdir()] == [".so"]  # no leftovers
 
 
@@ -136,8 +136,8 @@ def test_without_native_scan_falls_back_to_pytorch(
     args = scan_inputs(2, 37, 6, 3, seed=5)
     with caplog.at_level(logging.INFO, logger=native.logger.name), torch.inference_mode():
         first, second = selective_scan(*args), selective_scan(*args)
-    assert native.load() is None
+    assert native.scan() is None and native.attention() is None
     assert torch.equal(first, torch.addcmul(_chunked_scan(*args[:5]), args[0], args[5]))
     assert torch.equal(first, second)
     assert torch.allclose(first.double(), selective_scan_reference(*args), atol=1e-4)
-    assert len(caplog.records) == 1 and "falls back to PyTorch" in caplog.text
+    assert len(caplog.records) == 1 and "fall back to PyTorch" in caplog.text

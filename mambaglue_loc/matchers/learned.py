@@ -37,7 +37,7 @@ class LearnedMatcher(torch.nn.Module):
         "features": "sift",  # the shipped weight set, e.g. weights/mambaglue_sift.pth
         "weights": None,  # another weights name or path; None = the shipped ones
         "allow_random_weights": False,  # the untrained model, for tests and baselines
-        "precision": "fp32",  # fp32 | bf16 | fp16 | auto
+        "precision": "auto",  # auto | fp32 | bf16 | fp16 (see precision.autocast)
         "compile": False,
         "cache_images": 64,  # images whose per-image work `match_pairs` keeps (LRU, ~1.5 MB each)
         "model": {},  # model conf overrides: depth_confidence, width_confidence, ...

@@ -25,6 +25,7 @@ import torch.nn.functional as F
 from torch import nn
 
 from ..io import load_torch_file
+from .attention import attention
 from .scan import selective_scan, softplus_inverse
 
 logger = logging.getLogger(__name__)
@@ -186,7 +187,7 @@ class SelfAttention(nn.Module):
         q, k, v = qkv[..., 0], qkv[..., 1], qkv[..., 2].contiguous()  # contiguous: fused kernel
         q, k = apply_rotary(encoding, q), apply_rotary(encoding, k)
         attn_mask = None if mask is None else mask[:, None, None, :]
-        context = F.scaled_dot_product_attention(q, k, v, attn_mask=attn_mask)
+        context = attention(q, k, v, attn_mask=attn_mask)
         return self.out_proj(context.transpose(1, 2).flatten(start_dim=-2))
 
 
@@ -326,8 +327,8 @@ class CrossAttention(nn.Module):
         if mask0 is None:
             # The fused attention kernel twice beats one shared similarity matrix with two
             # plain softmaxes (CPU and GPU alike); the result is the same.
-            m0 = F.scaled_dot_product_attention(qk0, qk1, v1, scale=1.0)
-            m1 = F.scaled_dot_product_attention(qk1, qk0, v0, scale=1.0)
+            m0 = attention(qk0, qk1, v1, scale=1.0)
+            m1 = attention(qk1, qk0, v0, scale=1.0)
         else:  # padded batches: one similarity matrix, masked, read in both directions
             sim = torch.einsum("bhid,bhjd->bhij", qk0, qk1)
             pair_mask = mask0[:, None, :, None] & mask1[:, None, None, :]

@@ -1,8 +1,10 @@
-"""Compile and load the fused selective scan, `scan_kernel.c`, with the system C compiler.
+"""Compile and load the CPU kernels, `scan_kernel.c` and `attention_kernel.c`, with the system
+C compiler, as one library.
 
-`load()` returns the kernel as a ctypes function (the call releases the GIL), or None where
-env `MAMBAGLUE_NATIVE=0`, no compiler is found (`$CC`, else `cc` or `gcc`) or it fails; then
-one log line says that the scan falls back to PyTorch. It is decided once per process.
+`scan()` and `attention()` return a kernel as a ctypes function (the call releases the GIL), or
+None where env `MAMBAGLUE_NATIVE=0`, no compiler is found (`$CC`, else `cc` or `gcc`) or it
+fails; then one log line says that they fall back to PyTorch. `attention()` is also None on a
+CPU without AVX-512-BF16. It is decided once per process.
 
 The library is cached in `$XDG_CACHE_HOME/mambaglue_loc` (default `~/.cache/mambaglue_loc`), a
 fresh temporary directory where that is not writable, under a name keyed by the source, the
@@ -27,7 +29,7 @@ from pathlib import Path
 
 logger = logging.getLogger(__name__)
 
-SOURCE = Path(__file__).with_name("scan_kernel.c")
+SOURCES = [Path(__file__).with_name(name) for name in ("scan_kernel.c", "attention_kernel.c")]
 COMPILE_FLAGS = ["-O3", "-ffast-math", "-march=native", "-fPIC"]
 # Linked in a separate step, without -ffast-math: gcc < 13 would link crtfastmath.o into the
 # library, which turns on flush-to-zero for the whole process when the library is loaded.
@@ -68,51 +70,85 @@ def _cache_dir() -> Path:
 
 def _build(cc: list[str]) -> Path:
     """The compiled library, from the cache or compiled now; raises where compilation fails."""
-    source = SOURCE.read_bytes()
-    key = hashlib.sha256(repr((source, cc, COMPILE_FLAGS, LINK_FLAGS, _cpu())).encode())
+    sources = [source.read_bytes() for source in SOURCES]
+    key = hashlib.sha256(repr((sources, cc, COMPILE_FLAGS, LINK_FLAGS, _cpu())).encode())
     cache = _cache_dir()
-    library = cache / f"scan_kernel-{key.hexdigest()[:16]}.so"
+    library = cache / f"kernels-{key.hexdigest()[:16]}.so"
     if library.exists():
         return library
     with tempfile.TemporaryDirectory(dir=cache) as work:
-        obj, lib = Path(work, "scan_kernel.o"), Path(work, "scan_kernel.so")
-        for command in (
-            [*cc, *COMPILE_FLAGS, "-c", str(SOURCE), "-o", str(obj)],
-            [*cc, str(obj), "-o", str(lib), *LINK_FLAGS],
-        ):
+        objects = [str(Path(work, source.stem + ".o")) for source in SOURCES]
+        lib = Path(work, "kernels.so")
+        commands = [
+            [*cc, *COMPILE_FLAGS, "-c", str(source), "-o", obj]
+            for source, obj in zip(SOURCES, objects, strict=True)
+        ]
+        for command in [*commands, [*cc, *objects, "-o", str(lib), *LINK_FLAGS]]:
             subprocess.run(command, check=True, capture_output=True, text=True, timeout=120)
         os.replace(lib, library)
     return library
 
 
 @functools.cache
-def _load():
+def _load() -> ctypes.CDLL | None:
     if os.environ.get("MAMBAGLUE_NATIVE") == "0":
-        logger.info("MAMBAGLUE_NATIVE=0: the selective scan falls back to PyTorch")
+        logger.info("MAMBAGLUE_NATIVE=0: the selective scan and attention fall back to PyTorch")
         return None
     cc = _compiler()
     if cc is None:
         logger.warning(
-            "no C compiler found ($CC, cc, gcc): the selective scan falls back to PyTorch"
+            "no C compiler found ($CC, cc, gcc): the selective scan and attention fall back "
+            "to PyTorch"
         )
         return None
     try:
-        kernel = ctypes.CDLL(str(_build(cc))).mambaglue_selective_scan
+        library = ctypes.CDLL(str(_build(cc)))
     except (OSError, subprocess.SubprocessError) as error:
         lines = str(error).splitlines()
         if isinstance(error, subprocess.CalledProcessError):  # the compiler's first error
             lines = [line for line in error.stderr.splitlines() if "error" in line] or lines
         logger.warning(
-            "native selective scan unavailable (%s): the scan falls back to PyTorch", lines[0]
+            "native kernels unavailable (%s): the selective scan and attention fall back to "
+            "PyTorch",
+            lines[0],
         )
         return None
-    kernel.argtypes = [ctypes.c_void_p] * 8 + [ctypes.c_long] * 4
-    kernel.restype = None
+    library.mambaglue_selective_scan.argtypes = [ctypes.c_void_p] * 8 + [ctypes.c_long] * 4
+    library.mambaglue_selective_scan.restype = None
+    attention = library.mambaglue_attention_bf16
+    attention.argtypes = [ctypes.c_void_p] * 4 + [ctypes.c_long] * 3 + [ctypes.c_float]
+    attention.restype = ctypes.c_int
+    return library
+
+
+def _library() -> ctypes.CDLL | None:
+    with _lock:
+        return _load()
+
+
+@functools.cache
+def scan():
+    """The fused scan `f(u, delta, A2, B, C, D, y, h, batch, L, d, n)` (see scan_kernel.c),
+    taking data pointers and sizes, or None: fall back to PyTorch."""
+    library = _library()
+    return None if library is None else library.mambaglue_selective_scan
+
+
+@functools.cache
+def attention():
+    """The bf16 attention `f(q, k, v, out, batch, M, N, scale) -> status` (see
+    attention_kernel.c), or None: no library, or a CPU without AVX-512-BF16."""
+    library = _library()
+    if library is None:
+        return None
+    kernel = library.mambaglue_attention_bf16
+    if kernel(None, None, None, None, 0, 0, 0, 1.0) == -1:  # built without AVX-512-BF16
+        logger.info("no AVX-512-BF16 here: attention stays with PyTorch's fp32 kernel")
+        return None
     return kernel
 
 
-def load():
-    """The fused scan `f(u, delta, A2, B, C, D, y, h, batch, L, d, n)` (see scan_kernel.c),
-    taking data pointers and sizes, or None: fall back to PyTorch."""
-    with _lock:
-        return _load()
+def clear() -> None:
+    """Forget the decisions: the next call builds or loads again (tests)."""
+    for cached in (_load, scan, attention):
+        cached.cache_clear()

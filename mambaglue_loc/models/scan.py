@@ -161,7 +161,7 @@ def selective_scan(
             t.requires_grad for t in (u, delta, A, B, C, D)
         )
         if not needs_grad and u.shape[1] > 0:  # inference: the fused loop, else the chunked scan
-            kernel = native.load() if u.device.type == "cpu" else None
+            kernel = native.scan() if u.device.type == "cpu" else None
             if kernel is not None:
                 return _native_scan(kernel, u, delta, A, B, C, D)
             return torch.addcmul(_chunked_scan(u, delta, A.float(), B, C), u, D.float())

@@ -76,7 +76,7 @@ class MambaGlueMatcher(BaseModel):
         "weights": None,  # another weights name or path
         "allow_random_weights": False,  # the untrained model, for tests only
         "scale_convention": "colmap",  # colmap: hloc's sift features; opencv: ours
-        "precision": "fp32",  # fp32 | bf16 | fp16 | auto
+        "precision": "auto",  # auto | fp32 | bf16 | fp16 (see precision.autocast)
         "depth_confidence": None,  # None: the model's default (0.95); -1: full depth
         "width_confidence": None,  # None: the model's default (0.99); -1: no pruning
         "filter_threshold": None,  # None: the model's default (0.1)

@@ -4,7 +4,7 @@ model:
   name: learned
   preset: lightglue
   features: sift
-  precision: fp32
+  precision: auto
   model:
     depth_confidence: 0.95
     width_confidence: 0.99

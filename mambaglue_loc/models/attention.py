@@ -1,0 +1,76 @@
+"""Softmax attention for the model: PyTorch's fused kernel, or, on the CPU within
+`bf16_dot_products()`, the native kernel of `attention_kernel.c`, which takes its dot products
+in bf16 where the CPU has AVX-512-BF16 (about 2.5x the speed of the fp32 kernel at 2,048
+keypoints, docs/throughput.md).
+
+A switch, not always on: the kernel rounds q, k, v and the probabilities to bf16, so matches
+move a little. `precision: auto`, the presets' default, turns it on for inference on the CPU
+(`mambaglue_loc.precision.autocast`); `fp32` keeps PyTorch's kernel. Training (autograd),
+masked (padded) batches, other head sizes and CPUs without AVX-512-BF16 always take PyTorch's.
+The switch is per thread, as the worker threads of `match_features` each enter it.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import threading
+from collections.abc import Iterator
+
+import torch
+import torch.nn.functional as F
+
+from . import native
+
+_state = threading.local()
+
+
+@contextlib.contextmanager
+def bf16_dot_products() -> Iterator[None]:
+    """Within this thread's block, attention on the CPU takes the native bf16 kernel."""
+    previous = getattr(_state, "bf16", False)
+    _state.bf16 = True
+    try:
+        yield
+    finally:
+        _state.bf16 = previous
+
+
+def attention(
+    q: torch.Tensor,
+    k: torch.Tensor,
+    v: torch.Tensor,
+    attn_mask: torch.Tensor | None = None,
+    scale: float | None = None,
+) -> torch.Tensor:
+    """`F.scaled_dot_product_attention(q, k, v, attn_mask, scale=scale)`; q, k, v: (..., L, d)."""
+    if _native_applies(q, k, v, attn_mask):
+        kernel = native.attention()
+        if kernel is not None:
+            return _native_attention(kernel, q, k, v, scale)
+    return F.scaled_dot_product_attention(q, k, v, attn_mask=attn_mask, scale=scale)
+
+
+def _native_applies(q, k, v, attn_mask) -> bool:
+    return (
+        getattr(_state, "bf16", False)
+        and attn_mask is None
+        and not torch.is_grad_enabled()
+        and all(t.device.type == "cpu" and t.dtype == torch.float32 for t in (q, k, v))
+        and q.shape[-1] == k.shape[-1] == v.shape[-1] == 32
+        and q.shape[:-2] == k.shape[:-2] == v.shape[:-2]
+        and k.shape[-2] == v.shape[-2] > 0
+    )
+
+
+def _native_attention(kernel, q, k, v, scale: float | None) -> torch.Tensor:
+    *batch, m, d = q.shape
+    n = k.shape[-2]
+    q, k, v = (t.reshape(-1, t.shape[-2], d).contiguous() for t in (q, k, v))
+    out = torch.empty_like(q)
+    scale = d**-0.5 if scale is None else scale
+    status = kernel(
+        q.data_ptr(), k.data_ptr(), v.data_ptr(), out.data_ptr(), q.shape[0], m, n, scale
+    )
+    if status != 0:
+        raise MemoryError(f"native attention failed (status {status}) on {q.shape[0]} x {m} x {n}")
+    return out.view(*batch, m, d)
