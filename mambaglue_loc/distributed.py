@@ -186,12 +186,16 @@ def _run_here(factory, tasks, load, prefetch, workers, threads) -> Iterator[Any]
     pairs side by side, one core each, keep both busy; torch and OpenCV release the GIL
     in their kernels. Each thread has its own worker (as a Ray actor does), unless the worker
     says it is `thread_safe`: then the threads share it (a matcher and its cache of encoded
-    images). Results come back in task order.
+    images). By default (`workers=None`) one thread per core, or one in all with a GPU or for
+    a worker that says `side_by_side = False` (its own kernels already fill the cores, and two
+    tasks at once only raise the peak memory). Results come back in task order.
     """
     import torch
 
+    first = factory()
     if workers is None:
-        workers = 1 if torch.cuda.is_available() else cores()
+        alone = torch.cuda.is_available() or not getattr(first, "side_by_side", True)
+        workers = 1 if alone else cores()
 
     def gather(task: Task) -> dict:
         return {key: load(key) for key in task.needs}
@@ -199,13 +203,11 @@ def _run_here(factory, tasks, load, prefetch, workers, threads) -> Iterator[Any]
     items = prefetch(gather, list(tasks)) if prefetch else ((t, gather(t)) for t in tasks)
     if workers == 1:
         with _threads(threads) if threads else contextlib.nullcontext():
-            work = factory()
             for task, shared in items:
-                yield work(task.payload, shared)
+                yield first(task.payload, shared)
         return
     with _threads(threads or max(1, cores() // workers)):
         idle: queue.SimpleQueue = queue.SimpleQueue()
-        first = factory()
         shared_work = getattr(first, "thread_safe", False)
         for i in range(workers):
             idle.put(first if shared_work or i == 0 else factory())

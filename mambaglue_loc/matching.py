@@ -269,6 +269,7 @@ class _ChunkMatcher:
         self.matcher = matcher.to(_device()).eval() if hasattr(matcher, "to") else matcher
         self.side1 = side1
         self.thread_safe = getattr(matcher, "thread_safe", False)  # then threads share it
+        self.side_by_side = getattr(matcher, "side_by_side", True)  # else one pair at a time
 
     def __call__(self, chunk: list[tuple[str, str]], shared: dict) -> list:
         features0 = {a: _writable(shared[(0, a)]) for a, _ in chunk}

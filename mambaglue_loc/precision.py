@@ -2,7 +2,8 @@
 
 On CPUs with AMX or AVX-512-BF16, bf16 matrix products run several times faster than fp32
 (measured in docs/latency.md); elsewhere bf16 autocast would be emulated and slow, so it is
-switched off.
+switched off. `auto` on the CPU rounds only attention to bf16 (models/attention.py): autocast
+rounds every layer's output, and PyTorch's fused attention gains nothing from it.
 """
 
 from __future__ import annotations

@@ -86,6 +86,21 @@ def test_a_thread_safe_worker_is_shared():
     assert out[0][1].most > 1  # the threads ran it side by side
 
 
+class _Alone(_SharedRecorder):
+    """A worker whose own kernels fill the cores: by default its tasks run one at a time."""
+
+    side_by_side = False
+
+
+@pytest.mark.parametrize("cls", [_SharedRecorder, _Alone])
+def test_default_workers_one_per_core_unless_the_worker_runs_alone(cls):
+    if distributed.cores() < 2 or torch.cuda.is_available():
+        pytest.skip("one core (or a GPU): one worker in any case")
+    out = list(distributed.Cluster(None).map(cls, _tasks(8), lambda key: 0, workers=None))
+    assert [o[0] for o in out] == list(range(8))
+    assert out[0][1].most == (1 if cls is _Alone else 2)
+
+
 def test_an_error_in_a_task_reaches_the_caller_and_restores_threads():
     before = torch.get_num_threads()
     tasks = _tasks(6) + [distributed.Task("fail", needs=("x",))] + _tasks(6)

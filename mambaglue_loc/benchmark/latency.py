@@ -1,7 +1,7 @@
 """Latency per pair of MambaGlue vs the LightGlue preset, 256 to 4096 keypoints (issue 3).
 
     python -m mambaglue_loc.benchmark.latency [--sizes 256 512 1024 2048 4096] [--repeats 11]
-        [--threads T] [--device cpu [cuda]] [--precision fp32 bf16] [--output docs/latency.md]
+        [--threads T] [--device cpu [cuda]] [--precision fp32 auto bf16] [--output docs/latency.md]
 
 One real pair (two nearby views of a synthetic plaza, OpenCV SIFT) is cut to exactly K
 keypoints per image: the K strongest, which is what `SIFT(max_keypoints=K)` returns, padded by
@@ -35,6 +35,7 @@ from tqdm import tqdm
 from .. import memory
 from ..extractors import SIFT
 from ..io import atomic_output, write_block
+from ..models import native
 from ..models.mambaglue import FEATURES, PRESETS, WEIGHTS_DIR, MambaGlue
 from ..precision import autocast, cpu_has_bf16
 from ..presets import load_preset
@@ -54,7 +55,7 @@ default_conf = {
     "warmup": 1,
     "threads": None,  # None: torch's default (OMP_NUM_THREADS)
     "devices": ["cpu", "cuda"] if torch.cuda.is_available() else ["cpu"],
-    "precisions": ["fp32", "bf16"],  # non-fp32 ones are timed at full depth against fp32
+    "precisions": ["fp32", "auto", "bf16"],  # others than fp32: at full depth against fp32
     "seed": 0,
     "budget_s": 40.0,  # per size and device: fewer repeats (>= MIN_REPEATS) for slow sizes
     "image_size": IMAGE_SIZE,
@@ -222,15 +223,24 @@ def fit_exponent(sizes: list[int], milliseconds: list[float]) -> float | None:
     return float(np.polyfit(np.log(sizes), np.log(milliseconds), 1)[0])
 
 
+PRECISION_NAMES = {
+    "auto": "auto (on the CPU: attention's dot products in bf16)",
+    "bf16": "bf16 autocast",
+    "fp16": "fp16 autocast",
+}
+
+
 def usable_precisions(device: str, precisions: list[str]) -> list[str]:
     """fp32 first, then the others that really run on `device` (autocast would silently fall
-    back to fp32 for bf16 on a CPU without AMX / AVX-512-BF16, or fp16 on a CPU)."""
+    back to fp32 for bf16 on a CPU without AMX / AVX-512-BF16, or fp16 on a CPU; auto is fp32
+    on a CPU without the native bf16 attention)."""
     usable = ["fp32"]
     for precision in precisions:
         if precision == "fp32":
             continue
         cuda = torch.device(device).type == "cuda"
-        if cuda or (precision == "bf16" and cpu_has_bf16()):
+        native_bf16 = {"bf16": cpu_has_bf16(), "auto": native.attention() is not None}
+        if cuda or native_bf16.get(precision, False):
             usable.append(precision)
         else:
             logger.warning("Skipping %s on %s: no native support", precision, device)
@@ -399,8 +409,8 @@ def render_report(result: dict, command: str, info: dict[str, str]) -> str:
     for precision in others:
         lines += [
             "",
-            f"{precision} autocast vs fp32, full depth: time, speed-up (per round, as the "
-            "ratio above), and the fraction of image0's "
+            f"{PRECISION_NAMES.get(precision, precision)} vs fp32, full depth: time, "
+            "speed-up (per round, as the ratio above), and the fraction of image0's "
             "`matches0` that are identical, over all keypoints and over those matched by either "
             "run (n/a: neither matched any).",
             "",
@@ -520,7 +530,7 @@ def main(argv: list[str] | None = None) -> Path:
         "--precision",
         nargs="+",
         default=default_conf["precisions"],
-        choices=["fp32", "bf16", "fp16"],
+        choices=["fp32", "auto", "bf16", "fp16"],
     )
     parser.add_argument(
         "--budget", type=float, default=default_conf["budget_s"], help="s per size; 0: no cap"

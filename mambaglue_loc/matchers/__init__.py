@@ -14,6 +14,10 @@ D x N, ...: what `io.read_features` returns); it returns, in order, what `__call
 each pair, up to float rounding. The learned matcher computes each image's first layer once
 (its pairs share it) and keeps it for `cache_images` images (default 64), so the caller should
 keep the pairs of an image close together; errors name the image.
+
+Two optional flags tell `match_features` how to run a matcher on worker threads:
+`thread_safe = True` (the threads may share one instance) and `side_by_side = False` (run one
+pair at a time by default: its own kernels already use every core).
 Lazy entries keep `import mambaglue_loc` free of torch-model code.
 """
 

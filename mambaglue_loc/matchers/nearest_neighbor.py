@@ -47,6 +47,9 @@ class NearestNeighbor:
     required_inputs = ["descriptors0", "descriptors1"]
     descriptor_dim = None  # any, both images must agree
     thread_safe = True  # no state: threads may share it
+    # One pair at a time by default: its distance product already runs on every core, and two
+    # pairs side by side were no faster but raised the peak memory by a third (throughput.md).
+    side_by_side = False
 
     def __init__(self, conf: dict | None = None):
         unknown = set(conf or {}) - set(self.default_conf)
