@@ -1,6 +1,6 @@
 """Softmax attention for the model: PyTorch's fused kernel, or, on the CPU within
 `bf16_dot_products()`, the native kernel of `attention_kernel.c`, which takes its dot products
-in bf16 where the CPU has AVX-512-BF16 (about 2.5x the speed of the fp32 kernel at 2,048
+in bf16 where the CPU has AVX-512-BF16 (2.2x the speed of the fp32 kernel at 2,048
 keypoints, docs/throughput.md).
 
 A switch, not always on: the kernel rounds q, k, v and the probabilities to bf16, so matches
