@@ -10,17 +10,25 @@ import torch
 import torch.nn.functional as F
 
 from mambaglue_loc.models import LightGlue, MambaGlue, attention, native
-from mambaglue_loc.precision import autocast, cpu_has_bf16
+from mambaglue_loc.precision import autocast
 from tests.test_shipped_weights import fixed_pair, shipped_matches0
 
 RECORDED = np.load(os.path.join(os.path.dirname(__file__), "data", "shipped_matches.npz"))
+
+
+def cpu_has_avx512_bf16() -> bool:
+    try:
+        with open("/proc/cpuinfo") as cpuinfo:
+            return "avx512_bf16" in cpuinfo.read()
+    except OSError:
+        return False
 
 
 @pytest.fixture
 def kernel():
     if os.environ.get("MAMBAGLUE_NATIVE") == "0" or native._compiler() is None:
         pytest.skip("no native kernels here: MAMBAGLUE_NATIVE=0 or no C compiler")
-    if not cpu_has_bf16():
+    if not cpu_has_avx512_bf16():
         assert native.attention() is None  # built, but without the bf16 instructions
         pytest.skip("this CPU has no AVX-512-BF16")
     kernel = native.attention()

@@ -47,8 +47,9 @@ class NearestNeighbor:
     required_inputs = ["descriptors0", "descriptors1"]
     descriptor_dim = None  # any, both images must agree
     thread_safe = True  # no state: threads may share it
-    # One pair at a time by default: its distance product already runs on every core, and two
-    # pairs side by side were no faster but raised the peak memory by a third (throughput.md).
+    # One pair at a time by default, as its distance product already runs on every core: two
+    # pairs side by side were 1.2-1.5x faster (600 query pairs) but held a third more memory
+    # (throughput.md); `workers=2` chooses them.
     side_by_side = False
 
     def __init__(self, conf: dict | None = None):
