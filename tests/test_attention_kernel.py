@@ -8,10 +8,10 @@ import numpy as np
 import pytest
 import torch
 import torch.nn.functional as F
+from test_shipped_weights import fixed_pair, shipped_matches0
 
 from mambaglue_loc.models import LightGlue, MambaGlue, attention, native
 from mambaglue_loc.precision import autocast
-from tests.test_shipped_weights import fixed_pair, shipped_matches0
 
 RECORDED = np.load(os.path.join(os.path.dirname(__file__), "data", "shipped_matches.npz"))
 
