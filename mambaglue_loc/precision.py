@@ -29,16 +29,17 @@ def cpu_has_bf16() -> bool:
 
 
 def autocast(device: torch.device | str, precision: str) -> contextlib.AbstractContextManager:
-    """fp32 | bf16 (autocast: CUDA, or a CPU with native bf16) | fp16 (autocast, CUDA) | auto:
-    fp16 autocast on CUDA; on the CPU fp32, but for attention's dot products in bf16 where the
-    CPU has AVX-512-BF16 (`models/attention.py`: no autocast, which rounds every layer)."""
+    """fp32 | bf16 (autocast: CUDA, or a CPU with native bf16) | fp16 (autocast, CUDA) | auto
+    (the matchers' default): fp32 but for what was measured to keep the matches, which so far
+    is attention's dot products in bf16 on a CPU with AVX-512-BF16 (`models/attention.py`; not
+    autocast, which rounds every layer). On CUDA auto is fp32: fp16 there is not measured."""
     if precision not in PRECISIONS:
         raise ValueError(f"precision must be one of {PRECISIONS}, got {precision!r}")
     device = torch.device(device)
     if precision == "auto":
-        if device.type != "cuda":
+        if device.type == "cpu":
             return bf16_dot_products()
-        precision = "fp16"
+        precision = "fp32"
     if precision == "fp16" and device.type == "cuda":
         return torch.autocast("cuda", dtype=torch.float16)
     if precision == "bf16" and (device.type == "cuda" or cpu_has_bf16()):

@@ -99,8 +99,11 @@ def test_switch_decides_the_path(kernel, monkeypatch):
 def test_auto_precision_switches_it_on_only_on_the_cpu():
     with autocast("cpu", "auto"):
         assert attention._state.bf16
-    with autocast("cpu", "fp32"):
-        assert not getattr(attention._state, "bf16", False)
+    for device, precision in (("cpu", "fp32"), ("cuda", "auto")):
+        context = autocast(device, precision)
+        assert isinstance(context, torch.autocast) and not context._enabled  # fp32
+        with context:
+            assert not getattr(attention._state, "bf16", False)
     assert not getattr(attention._state, "bf16", False)
 
 
