@@ -187,8 +187,8 @@ def _run_here(factory, tasks, load, prefetch, workers, threads) -> Iterator[Any]
     in their kernels. Each thread has its own worker (as a Ray actor does), unless the worker
     says it is `thread_safe`: then the threads share it (a matcher and its cache of encoded
     images). By default (`workers=None`) one thread per core, or one in all with a GPU or for
-    a worker that says `side_by_side = False` (its own kernels already fill the cores, and two
-    tasks at once only raise the peak memory). Results come back in task order.
+    a worker that says `side_by_side = False` (its own kernels already use the cores: one task
+    at a time holds less in memory). Results come back in task order.
     """
     import torch
 
