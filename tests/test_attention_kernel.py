@@ -16,19 +16,11 @@ from mambaglue_loc.precision import autocast
 RECORDED = np.load(os.path.join(os.path.dirname(__file__), "data", "shipped_matches.npz"))
 
 
-def cpu_has_avx512_bf16() -> bool:
-    try:
-        with open("/proc/cpuinfo") as cpuinfo:
-            return "avx512_bf16" in cpuinfo.read()
-    except OSError:
-        return False
-
-
 @pytest.fixture
 def kernel():
     if os.environ.get("MAMBAGLUE_NATIVE") == "0" or native._compiler() is None:
         pytest.skip("no native kernels here: MAMBAGLUE_NATIVE=0 or no C compiler")
-    if not cpu_has_avx512_bf16():
+    if "avx512_bf16" not in native._cpu():  # the flags line native.py keys its build by
         assert native.attention() is None  # built, but without the bf16 instructions
         pytest.skip("this CPU has no AVX-512-BF16")
     kernel = native.attention()

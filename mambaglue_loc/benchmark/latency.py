@@ -234,16 +234,16 @@ def usable_precisions(device: str, precisions: list[str]) -> list[str]:
     """fp32 first, then the others that really run on `device` (autocast would silently fall
     back to fp32 for bf16 on a CPU without AMX / AVX-512-BF16, or fp16 on a CPU; auto is fp32
     on CUDA and on a CPU without the native bf16 attention)."""
+    cuda = torch.device(device).type == "cuda"
+    runs = {
+        "bf16": cuda or cpu_has_bf16(),
+        "fp16": cuda,
+        "auto": not cuda and native.attention() is not None,  # fp32 on CUDA
+    }
     usable = ["fp32"]
     for precision in precisions:
         if precision == "fp32":
             continue
-        cuda = torch.device(device).type == "cuda"
-        runs = {
-            "bf16": cuda or cpu_has_bf16(),
-            "fp16": cuda,
-            "auto": not cuda and native.attention() is not None,  # fp32 on CUDA
-        }
         if runs.get(precision, False):
             usable.append(precision)
         else:
