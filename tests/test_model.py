@@ -113,11 +113,11 @@ def test_mixer_equals_its_definition_per_image(m, n, padded):
         mask0[1, 20:], mask1[1, 12:] = False, False
 
     def definition(x, enc, mask):
-        scanned, u = mixer.mamba(x, mask)
+        scanned, u = mixer.mamba(x, mask).chunk(2, -1)
         message = [mixer.attention(x, enc, mask), mixer.mamba.out_y(scanned), mixer.mamba.out_z(u)]
         return x + mixer.ffn(torch.cat([x, *message], -1))
 
-    for grad in (False, True):  # the chunked scan (inference) and the recursion (training)
+    for grad in (False, True):  # inference (the native branch where built) and training
         with torch.set_grad_enabled(grad):
             out0, out1 = mixer(x0, x1, enc0, enc1, mask0, mask1)
             for out, x, enc, mask in ((out0, x0, enc0, mask0), (out1, x1, enc1, mask1)):

@@ -25,8 +25,9 @@ import torch.nn.functional as F
 from torch import nn
 
 from ..io import load_torch_file
+from . import native
 from .attention import attention
-from .scan import selective_scan, softplus_inverse
+from .scan import LOG2_E, selective_scan, softplus_inverse
 
 logger = logging.getLogger(__name__)
 
@@ -195,8 +196,11 @@ class MambaBranch(nn.Module):
     """Branch (iii): f(x) = SiLU(Conv1d(Linear(d -> d/2)(x))) over the token sequence;
     y = Linear(d/2 -> d)(Scan(f(x))) with a selective scan, z = Linear(d/2 -> d)(f(x)).
 
-    `forward` stops before the two output linears and returns Scan(f(x)) and f(x): the update
-    MLP's first linear reads y and z, so the mixer folds `out_y` and `out_z` into it.
+    `forward` stops before the two output linears and returns [Scan(f(x)) | f(x)]: the update
+    MLP's first linear reads y and z, so the mixer folds `out_y` and `out_z` into it. For CPU
+    inference everything after the input projection is one C function (`mamba_kernel.c`,
+    built by `native.py`; PyTorch's ops where there is none): at 1,024 keypoints the branch's
+    thirty small ops cost more than their arithmetic (docs/latency.md).
     """
 
     def __init__(self, dim: int, d_state: int, conv_kernel: int):
@@ -216,18 +220,60 @@ class MambaBranch(nn.Module):
         self.out_y = nn.Linear(inner, dim)
         self.out_z = nn.Linear(inner, dim)
 
-    def forward(self, x: torch.Tensor, mask: torch.Tensor | None) -> tuple[torch.Tensor, ...]:
+    def forward(self, x: torch.Tensor, mask: torch.Tensor | None) -> torch.Tensor:
+        """B x L x dim -> B x L x dim ([Scan(f(x)) | f(x)]); a mask pads at the end only."""
         u = self.in_proj(x)
-        if mask is not None:  # padding sits at the end of the sequence: zero it for the conv
+        kernel = native.mamba_branch() if self._native_applies(u) else None
+        if kernel is not None:
+            fused = self._native(kernel, u, mask)
+            if fused is not None:
+                return fused
+        if mask is not None:  # zero the padding for the conv
             u = u * mask[..., None]
         u = F.silu(self.conv(u.transpose(1, 2))[..., : x.shape[1]].transpose(1, 2))
         dt, B, C = self.x_proj(u).split([self.dt_rank, *(2 * [self.A_log.shape[1]])], dim=-1)
         delta = F.softplus(self.dt_proj(dt))
         scanned = selective_scan(u, delta, -torch.exp(self.A_log), B, C, self.D).to(u.dtype)
-        return scanned, u
+        return torch.cat([scanned, u], -1)
 
-    def pair(self, x0, x1, mask0, mask1) -> tuple[tuple[torch.Tensor, ...], ...]:
-        """`forward` on both images as one batch: half the (small, many) scan ops.
+    @staticmethod
+    def _native_applies(u: torch.Tensor) -> bool:
+        return u.device.type == "cpu" and u.dtype == torch.float32 and not torch.is_grad_enabled()
+
+    def _native(self, kernel, u0: torch.Tensor, mask: torch.Tensor | None) -> torch.Tensor | None:
+        """`forward` after the input projection in `mamba_kernel.c`; None for sizes it does not
+        take. Padding rows (past each sequence's mask count) come out as zeros."""
+        b, length, inner = u0.shape
+        n, K = self.A_log.shape[1], self.conv.kernel_size[0]
+        conv_w, conv_b, x_w, dt_w, dt_b, A2, D = self._native_weights()
+        counts = torch.full((b,), length) if mask is None else mask.sum(1)
+        start, u0 = torch.arange(b) * length, u0.contiguous()
+        out, work = u0.new_empty(b, length, 2 * inner), u0.new_empty(b * length, inner + 2 * n)
+        pointers = (u0, conv_w, conv_b, x_w, dt_w, dt_b, A2, D, start, counts, out, work)
+        status = kernel(*(t.data_ptr() for t in pointers), b * length, b, inner, n, self.dt_rank, K)
+        return out if status == 0 else None
+
+    def _native_weights(self) -> list[torch.Tensor]:
+        """The weights in the layouts `mamba_kernel.c` reads, contiguous float32."""
+
+        def layouts():
+            weights = [
+                self.conv.weight[:, 0].t(),  # (K, inner): tap-major
+                self.conv.bias,
+                self.x_proj.weight.t(),
+                self.dt_proj.weight.t(),
+                self.dt_proj.bias,
+                -torch.exp(self.A_log).t() * LOG2_E,  # A2: exp(delta A) = 2^(delta A2)
+                self.D,
+            ]
+            return [t.float().contiguous() for t in weights]
+
+        params = (*self.conv.parameters(), self.x_proj.weight, *self.dt_proj.parameters())
+        params = (*params, self.A_log, self.D)
+        return kept_while_unchanged(self, "_layouts", params, layouts)
+
+    def pair(self, x0, x1, mask0, mask1) -> tuple[torch.Tensor, torch.Tensor]:
+        """`forward` on both images as one batch: one call of the kernel (or of each small op).
 
         The shorter sequence is padded at its end, with its padding masked. Exact: the scan is
         causal, and the masked padding is zero where the convolution reads it, as its own
@@ -245,8 +291,8 @@ class MambaBranch(nn.Module):
 
             (x0, mask0), (x1, mask1) = padded(x0, mask0), padded(x1, mask1)
             mask = torch.cat([mask0, mask1])
-        outputs = self(torch.cat([x0, x1]), mask)
-        return tuple(t[:b, :m] for t in outputs), tuple(t[b:, :n] for t in outputs)
+        both = self(torch.cat([x0, x1]), mask)
+        return both[:b, :m], both[b:, :n]
 
 
 class Mixer(nn.Module):
@@ -279,30 +325,38 @@ class Mixer(nn.Module):
         if branch is None:
             return x + self.ffn(torch.cat([x, s], -1))
         weight, bias = folded
-        return x + self.ffn[1:](F.linear(torch.cat([x, s, *branch], -1), weight, bias))
+        return x + self.ffn[1:](F.linear(torch.cat([x, s, branch], -1), weight, bias))
 
     def _first_linear_on_branch(self) -> tuple[torch.Tensor, torch.Tensor]:
         """The MLP's first linear with `out_y` and `out_z` folded in: it reads [x | s | Scan(f(x))
-        | f(x)] (3d wide) instead of [x | s | y | z] (4d), the same map with fewer operations.
-
-        Without autograd the fold is kept and reused while the weights it reads are unchanged
-        (their version counters: an optimiser step or a load bumps them).
-        """
+        | f(x)] (3d wide) instead of [x | s | y | z] (4d), the same map with fewer operations."""
         first, dim = self.ffn[0], self.attention.out_proj.out_features
         out_y, out_z = self.mamba.out_y, self.mamba.out_z
+
+        def fold():
+            on_xs, on_y, on_z = first.weight.split([2 * dim, dim, dim], 1)
+            weight = torch.cat([on_xs, on_y @ out_y.weight, on_z @ out_z.weight], 1)
+            bias = torch.addmv(torch.addmv(first.bias, on_y, out_y.bias), on_z, out_z.bias)
+            return weight, bias
+
         params = (first.weight, first.bias, out_y.weight, out_y.bias, out_z.weight, out_z.bias)
-        # Inference tensors (weights loaded under inference_mode) have no version counter.
-        reuse = not torch.is_grad_enabled() and not any(p.is_inference() for p in params)
-        key = tuple((p.data_ptr(), p._version) for p in params) if reuse else None
-        cached = getattr(self, "_folded", None)
-        if reuse and cached is not None and cached[0] == key:
-            return cached[1]
-        on_xs, on_y, on_z = first.weight.split([2 * dim, dim, dim], 1)
-        weight = torch.cat([on_xs, on_y @ out_y.weight, on_z @ out_z.weight], 1)
-        bias = torch.addmv(torch.addmv(first.bias, on_y, out_y.bias), on_z, out_z.bias)
-        if reuse:
-            self._folded = (key, (weight, bias))
-        return weight, bias
+        return kept_while_unchanged(self, "_folded", params, fold)
+
+
+def kept_while_unchanged(module: nn.Module, name: str, params, compute):
+    """`compute()`, kept on `module` as `name` and reused while the parameters it reads are
+    unchanged (their version counters: an optimiser step or a load bumps them). Only without
+    autograd, and not for inference tensors (weights loaded under inference_mode), which have
+    no version counter: those recompute every call."""
+    reuse = not torch.is_grad_enabled() and not any(p.is_inference() for p in params)
+    key = tuple((p.data_ptr(), p._version) for p in params) if reuse else None
+    cached = getattr(module, name, None)
+    if reuse and cached is not None and cached[0] == key:
+        return cached[1]
+    value = compute()
+    if reuse:
+        setattr(module, name, (key, value))
+    return value
 
 
 # ---------------------------------------------------------------------------------------------

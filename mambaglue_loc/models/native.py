@@ -1,8 +1,8 @@
-"""Compile and load the CPU kernels, `scan_kernel.c` and `attention_kernel.c`, with the system
+"""Compile and load the CPU kernels, `mamba_kernel.c` and `attention_kernel.c`, with the system
 C compiler, as one library.
 
-`scan()` and `attention()` return a kernel as a ctypes function (the call releases the GIL), or
-None where env `MAMBAGLUE_NATIVE=0`, no compiler is found (`$CC`, else `cc` or `gcc`) or it
+`mamba_branch()` and `attention()` return a kernel as a ctypes function (the call releases the
+GIL), or None where env `MAMBAGLUE_NATIVE=0`, no compiler is found (`$CC`, else `cc` or `gcc`) or it
 fails; then one log line says that they fall back to PyTorch. `attention()` is also None on a
 CPU without AVX-512-BF16. It is decided once per process.
 
@@ -29,7 +29,7 @@ from pathlib import Path
 
 logger = logging.getLogger(__name__)
 
-SOURCES = [Path(__file__).with_name(name) for name in ("scan_kernel.c", "attention_kernel.c")]
+SOURCES = [Path(__file__).with_name(name) for name in ("mamba_kernel.c", "attention_kernel.c")]
 COMPILE_FLAGS = ["-O3", "-ffast-math", "-march=native", "-fPIC"]
 # Linked in a separate step, without -ffast-math: gcc < 13 would link crtfastmath.o into the
 # library, which turns on flush-to-zero for the whole process when the library is loaded.
@@ -92,12 +92,12 @@ def _build(cc: list[str]) -> Path:
 @functools.cache
 def _load() -> ctypes.CDLL | None:
     if os.environ.get("MAMBAGLUE_NATIVE") == "0":
-        logger.info("MAMBAGLUE_NATIVE=0: the selective scan and attention fall back to PyTorch")
+        logger.info("MAMBAGLUE_NATIVE=0: the Mamba branch and attention fall back to PyTorch")
         return None
     cc = _compiler()
     if cc is None:
         logger.warning(
-            "no C compiler found ($CC, cc, gcc): the selective scan and attention fall back "
+            "no C compiler found ($CC, cc, gcc): the Mamba branch and attention fall back "
             "to PyTorch"
         )
         return None
@@ -108,13 +108,14 @@ def _load() -> ctypes.CDLL | None:
         if isinstance(error, subprocess.CalledProcessError):  # the compiler's first error
             lines = [line for line in error.stderr.splitlines() if "error" in line] or lines
         logger.warning(
-            "native kernels unavailable (%s): the selective scan and attention fall back to "
+            "native kernels unavailable (%s): the Mamba branch and attention fall back to "
             "PyTorch",
             lines[0],
         )
         return None
-    library.mambaglue_selective_scan.argtypes = [ctypes.c_void_p] * 8 + [ctypes.c_long] * 4
-    library.mambaglue_selective_scan.restype = None
+    branch = library.mambaglue_mamba_branch
+    branch.argtypes = [ctypes.c_void_p] * 12 + [ctypes.c_long] * 6
+    branch.restype = ctypes.c_int
     attention = library.mambaglue_attention_bf16
     attention.argtypes = [ctypes.c_void_p] * 4 + [ctypes.c_long] * 3 + [ctypes.c_float]
     attention.restype = ctypes.c_int
@@ -127,11 +128,12 @@ def _library() -> ctypes.CDLL | None:
 
 
 @functools.cache
-def scan():
-    """The fused scan `f(u, delta, A2, B, C, D, y, h, batch, L, d, n)` (see scan_kernel.c),
-    taking data pointers and sizes, or None: fall back to PyTorch."""
+def mamba_branch():
+    """The fused Mamba branch `f(u0, conv_w, conv_b, x_w, dt_w, dt_b, A2, D, start, length, out,
+    work, rows, segments, d, n, R, K) -> status` (see mamba_kernel.c), taking data pointers and
+    sizes, or None: fall back to PyTorch."""
     library = _library()
-    return None if library is None else library.mambaglue_selective_scan
+    return None if library is None else library.mambaglue_mamba_branch
 
 
 @functools.cache
@@ -150,5 +152,5 @@ def attention():
 
 def clear() -> None:
     """Forget the decisions: the next call builds or loads again (tests)."""
-    for cached in (_load, scan, attention):
+    for cached in (_load, mamba_branch, attention):
         cached.cache_clear()

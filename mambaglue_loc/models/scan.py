@@ -1,5 +1,6 @@
-"""The selective scan of Mamba (S6): a fused C loop (else a chunked scan in PyTorch) for
-inference, a work-efficient parallel scan in PyTorch for training.
+"""The selective scan of Mamba (S6) in PyTorch: a chunked scan for inference, a work-efficient
+parallel scan for training. (CPU inference of the model runs the whole Mamba branch, scan
+included, in `mamba_kernel.c` where it is built; these are its fallback and its training path.)
 
 The recurrence, per channel d and state n, over the token sequence t:
 
@@ -10,15 +11,6 @@ is a first-order linear recurrence `h_t = a_t h_{t-1} + b_t`, with every decay `
 Training (autograd on): `linear_recurrence`, an odd/even (Blelloch-style) reduction. Neighbouring
 pairs (a, b) are combined, the half-length problem is solved recursively, then the even
 positions are filled in: O(L) work in O(log L) sequential steps.
-
-Inference (no autograd, `torch.no_grad` / `torch.inference_mode`) on the CPU: `_native_scan`,
-the sequential recurrence as one loop in C (`scan_kernel.c`, compiled at first use by
-`native.py`). It keeps the (n, d) state in L1 and reads every input once, where the chunked scan
-below runs about 2T + log(L/T) ops that each pass over the (L, n, d) state in memory. At batch 2,
-L = 1024, d=64, n=8 it takes 0.5-0.8 ms against 3-4 ms for the chunked scan on 2 threads and
-5-11 ms on 1 (AMD EPYC, shared); it is single-threaded and releases the GIL. Without a C
-compiler, where the build fails, with env MAMBAGLUE_NATIVE=0, or on another device, inference
-falls back to `_chunked_scan`, the same recurrence in PyTorch.
 
 `_chunked_scan`: the sequence is cut into chunks of T = 16 tokens, laid out as
 (batch, L/T, T, n*d) with d innermost so every element-wise op is contiguous and vectorised.
@@ -46,8 +38,6 @@ from __future__ import annotations
 import math
 
 import torch
-
-from . import native
 
 try:  # optional CUDA kernel, never required
     from mamba_ssm.ops.selective_scan_interface import selective_scan_fn
@@ -117,21 +107,6 @@ def _chunked_scan(u, delta, A, B, C, chunk: int = 16) -> torch.Tensor:
     return y[:, :length]
 
 
-def _native_scan(kernel, u, delta, A, B, C, D) -> torch.Tensor:
-    """The whole inference scan, y included, in the fused C loop of `scan_kernel.c`.
-
-    Inputs as in `selective_scan`, u, delta, B, C already float32 on the CPU.
-    """
-    (b, length, d), n = u.shape, A.shape[1]
-    u, delta, B, C = (t.contiguous() for t in (u, delta, B, C))
-    A2 = (A.float().t() * LOG2_E).contiguous()  # (n, d): exp(x) = 2^(x log2 e)
-    D = D.float().contiguous()
-    y, h = torch.empty(b, length, d), torch.empty(n * d)
-    pointers = (t.data_ptr() for t in (u, delta, A2, B, C, D, y, h))
-    kernel(*pointers, b, length, d, n)
-    return y
-
-
 def selective_scan(
     u: torch.Tensor,
     delta: torch.Tensor,
@@ -160,10 +135,7 @@ def selective_scan(
         needs_grad = torch.is_grad_enabled() and any(
             t.requires_grad for t in (u, delta, A, B, C, D)
         )
-        if not needs_grad and u.shape[1] > 0:  # inference: the fused loop, else the chunked scan
-            kernel = native.scan() if u.device.type == "cpu" else None
-            if kernel is not None:
-                return _native_scan(kernel, u, delta, A, B, C, D)
+        if not needs_grad and u.shape[1] > 0:  # inference: the chunked scan, in place
             return torch.addcmul(_chunked_scan(u, delta, A.float(), B, C), u, D.float())
         decay = torch.exp2(delta.unsqueeze(-1) * (A.float() * LOG2_E))  # (b, L, d, n)
         drive = (delta * u).unsqueeze(-1) * B.unsqueeze(2)  # (b, L, d, n)

@@ -1,0 +1,140 @@
+/* The Mamba branch after its input projection, as fused loops, for CPU inference.
+
+   Why it exists: in PyTorch the branch is some thirty small ops (the depthwise convolution,
+   SiLU, two small projections, softplus, the scan's own), each a pass over memory with its own
+   dispatch; at 1,024 keypoints they cost more than the scan itself. Here every input is read
+   once and the scan's state stays in L1. native.py compiles this file at run time with
+   -O3 -ffast-math -march=native. The loops are written in GCC's vector extensions, 16 floats
+   (one AVX-512 register, two AVX2 ones) at a time, so that they vectorise on any CPU. Plain C,
+   no torch or Python headers: called via ctypes.
+
+   Rows are tokens. The input u0 holds `segments` independent sequences: sequence s is rows
+   [start[s], start[s] + length[s]); rows past a sequence's length up to the next start are
+   padding, written as zeros. For every sequence, with t its local token index:
+       u_t       = SiLU(conv_b + sum_i conv_w[i] * u0_{t + i - K/2})  (zero outside the sequence)
+       [r|B|C]_t = x_w u_t                                            (r: R values, B, C: n)
+       delta_t   = softplus(dt_b + dt_w r_t)
+       h_t[k, j] = 2^(delta_t[j] A2[k, j]) h_{t-1}[k, j] + delta_t[j] u_t[j] B_t[k]  (h_{-1} = 0)
+       y_t[j]    = sum_k C_t[k] h_t[k, j] + D[j] u_t[j]
+   with A2 = A^T log2(e), so that 2^(delta A2) = exp(delta A). The output row is [y_t | u_t]
+   (2d floats), the order the update MLP's folded first linear reads.
+
+   Shapes, all contiguous float32: u0 (rows, d); conv_w (K, d) (tap-major); conv_b, dt_b, D (d);
+   x_w (d, R + 2n) and dt_w (R, d) (both transposed); A2 (n, d); out (rows, 2d); work
+   (rows, d + 2n) of scratch. Returns 0, or -1 for sizes it does not take (d not a multiple of
+   16, R + 2n > 32, n > 16): the caller then uses PyTorch. */
+#include <math.h>
+#include <string.h>
+
+#define LANES 16 /* floats per vector */
+#define PROJ 32  /* the projections [r | B | C] of a row: R + 2n <= PROJ, two vectors */
+#define STATES 16
+
+typedef float vf __attribute__((vector_size(4 * LANES)));
+typedef float vf_unaligned __attribute__((vector_size(4 * LANES), aligned(4)));
+typedef int vi __attribute__((vector_size(4 * LANES)));
+
+static inline vf load(const float *p) { return *(const vf_unaligned *)p; }
+static inline void store(float *p, vf v) { *(vf_unaligned *)p = v; }
+static inline vf splat(float x) { return (vf){0} + x; }
+static inline vf select(vi mask, vf a, vf b) { return (vf)((mask & (vi)a) | (~mask & (vi)b)); }
+
+/* 2^x, x clamped to [-126, 126]: 2^floor(x) from the exponent bits times a degree-6
+   polynomial of the fraction (a least-squares fit of 2^f on [0, 1), ~1e-7 relative in float). */
+static inline vf exp2v(vf x)
+{
+    x = select(x < -126.0f, splat(-126.0f), select(x > 126.0f, splat(126.0f), x));
+    const vf biased = x + 127.0f; /* in [1, 253]: truncation is floor */
+    const vi whole = __builtin_convertvector(biased, vi);
+    const vf f = biased - __builtin_convertvector(whole, vf);
+    vf p = 2.161291459e-4f * f + 1.246784650e-3f;
+    p = p * f + 9.675451570e-3f;
+    p = p * f + 5.548528061e-2f;
+    p = p * f + 2.402293056e-1f;
+    p = p * f + 6.931470444e-1f;
+    p = p * f + 1.0f;
+    return p * (vf)(whole << 23);
+}
+
+/* u (into out's right half), B, C and delta (into work) of one sequence's rows. */
+static void project(const float *u0, const float *conv_w, const float *conv_b, const float *x_w,
+                    const float *dt_w, const float *dt_b, float *out, float *work, long length,
+                    long d, long n, long R, long K)
+{
+    const long nproj = R + 2 * n;
+    float padded_x_w[d][PROJ]; /* x_w^T with zero columns up to PROJ: two vectors a row */
+    for (long j = 0; j < d; j++)
+        for (long q = 0; q < PROJ; q++)
+            padded_x_w[j][q] = q < nproj ? x_w[j * nproj + q] : 0.0f;
+    for (long t = 0; t < length; t++) {
+        float *u = out + t * 2 * d + d, *delta = work + t * (d + 2 * n);
+        vf proj_low = {0}, proj_high = {0};
+        for (long j0 = 0; j0 < d; j0 += LANES) {
+            vf a = load(conv_b + j0);
+            for (long i = 0; i < K; i++) {
+                const long tt = t + i - K / 2;
+                if (tt >= 0 && tt < length)
+                    a += load(conv_w + i * d + j0) * load(u0 + tt * d + j0);
+            }
+            a = a / (1.0f + exp2v(a * (float)-M_LOG2E)); /* SiLU */
+            store(u + j0, a);
+            for (long j = 0; j < LANES; j++) {
+                proj_low += load(padded_x_w[j0 + j]) * a[j];
+                proj_high += load(padded_x_w[j0 + j] + LANES) * a[j];
+            }
+        }
+        float proj[PROJ];
+        store(proj, proj_low);
+        store(proj + LANES, proj_high);
+        memcpy(delta + d, proj + R, sizeof(float) * 2 * n); /* B, C */
+        for (long j0 = 0; j0 < d; j0 += LANES) {
+            vf a = load(dt_b + j0);
+            for (long q = 0; q < R; q++)
+                a += load(dt_w + q * d + j0) * proj[q];
+            store(delta + j0, a);
+        }
+        for (long j = 0; j < d; j++) /* softplus, as PyTorch: linear above 20 (libmvec) */
+            delta[j] = delta[j] > 20.0f ? delta[j] : log1pf(expf(delta[j]));
+    }
+}
+
+/* y (into out's left half) of channels [j0, j0 + LANES) of one sequence. */
+static void scan(const float *A2, const float *D, float *out, const float *work, long length,
+                 long d, long n, long j0)
+{
+    vf h[STATES] = {0}, a2[STATES];
+    for (long k = 0; k < n; k++)
+        a2[k] = load(A2 + k * d + j0);
+    const vf Dj = load(D + j0);
+    for (long t = 0; t < length; t++) {
+        const float *delta_t = work + t * (d + 2 * n), *B = delta_t + d, *C = B + n;
+        float *y = out + t * 2 * d + j0;
+        const vf delta = load(delta_t + j0), u = load(y + d), du = delta * u;
+        vf acc = Dj * u;
+        for (long k = 0; k < n; k++) {
+            h[k] = exp2v(delta * a2[k]) * h[k] + du * B[k];
+            acc += C[k] * h[k];
+        }
+        store(y, acc);
+    }
+}
+
+int mambaglue_mamba_branch(const float *u0, const float *conv_w, const float *conv_b,
+                           const float *x_w, const float *dt_w, const float *dt_b,
+                           const float *A2, const float *D, const long *start,
+                           const long *length, float *out, float *work, long rows,
+                           long segments, long d, long n, long R, long K)
+{
+    if (d % LANES || R + 2 * n > PROJ || n > STATES)
+        return -1;
+    for (long s = 0; s < segments; s++) {
+        const long end = s + 1 < segments ? start[s + 1] : rows, used = start[s] + length[s];
+        float *out_s = out + start[s] * 2 * d, *work_s = work + start[s] * (d + 2 * n);
+        memset(out + used * 2 * d, 0, sizeof(float) * (end - used) * 2 * d); /* padding */
+        project(u0 + start[s] * d, conv_w, conv_b, x_w, dt_w, dt_b, out_s, work_s, length[s],
+                d, n, R, K);
+        for (long j0 = 0; j0 < d; j0 += LANES)
+            scan(A2, D, out_s, work_s, length[s], d, n, j0);
+    }
+    return 0;
+}
