@@ -30,6 +30,7 @@ confs = load_presets("matchers")
 PREFETCH = 4  # chunks of pairs loaded ahead of the matcher
 CACHE_SIZE = 32  # images kept in memory: pairs of a retrieval list share their query
 CHUNK_SIZE = 16  # pairs per chunk: seconds of MambaGlue, a lost chunk costs little
+CHUNK_IMAGES = 12  # images per chunk: their features, ~1 MB each at 2,048 keypoints, are in flight
 
 
 def dedupe_pairs(pairs: Sequence[tuple[str, str]]) -> list[tuple[str, str]]:
@@ -45,22 +46,30 @@ def dedupe_pairs(pairs: Sequence[tuple[str, str]]) -> list[tuple[str, str]]:
     return out
 
 
-def chunk_pairs(pairs: list[tuple[str, str]], size: int | None = None) -> list[list]:
-    """Consecutive pairs in chunks of `size` (default CHUNK_SIZE) to 2 x `size`, cut where
-    image 0 changes once half a chunk is full: the pairs of one image (a query's retrieval list)
-    then go to one worker, whose cache encodes that image once."""
-    size = size or CHUNK_SIZE
+def chunk_pairs(
+    pairs: list[tuple[str, str]], size: int | None = None, images: int | None = None
+) -> list[list]:
+    """Consecutive pairs in chunks of `size` (default CHUNK_SIZE) to 2 x `size` pairs and at
+    most `images` (default CHUNK_IMAGES) distinct images, cut where image 0 changes once half
+    a chunk is full: the pairs of one image (a query's retrieval list) stay together, up to the
+    image bound. The bound keeps what a chunk's features hold the same whatever the density of
+    the list: in a dense one nearly every pair brings a new image (docs/throughput.md)."""
+    size, images = size or CHUNK_SIZE, images or CHUNK_IMAGES
     chunks: list[list] = []
+    names: set[str] = set()
     for pair in pairs:
         current = chunks[-1] if chunks else None
         if (
             current is None
             or len(current) >= 2 * size
             or (len(current) >= max(1, size // 2) and pair[0] != current[-1][0])
+            or len(names | set(pair)) > images
         ):
             chunks.append([pair])
+            names = set(pair)
         else:
             current.append(pair)
+            names.update(pair)
     return chunks
 
 

@@ -13,7 +13,7 @@ from h5_files import assert_same_files
 
 from mambaglue_loc import distributed, extraction, io, matching
 from mambaglue_loc.extraction import extract_features
-from mambaglue_loc.matching import chunk_pairs, match_features
+from mambaglue_loc.matching import CHUNK_IMAGES, chunk_pairs, match_features
 from mambaglue_loc.models.mambaglue import MambaGlue
 
 
@@ -157,10 +157,19 @@ def test_match_features_on_threads_writes_the_one_worker_file(scene, tmp_path, c
 
 def test_chunks_keep_an_image_0_together():
     queries = [(f"query{i}", f"db{j}") for i in range(3) for j in range(20)]
-    assert [len(c) for c in chunk_pairs(queries, 16)] == [20, 20, 20]
+    assert [len(c) for c in chunk_pairs(queries, 16, images=21)] == [20, 20, 20]
+    assert [len(c) for c in chunk_pairs(queries, 16)] == [11, 9] * 3  # 12 images at most
     assert all(len({a for a, _ in c}) == 1 for c in chunk_pairs(queries, 16))
     small = [(f"query{i}", f"db{j}") for i in range(6) for j in range(5)]
     assert [len(c) for c in chunk_pairs(small, 16)] == [10, 10, 10]  # merged past half a chunk
     one = [("query", f"db{j}") for j in range(70)]
-    assert [len(c) for c in chunk_pairs(one, 16)] == [32, 32, 6]  # never over two chunks
+    assert [len(c) for c in chunk_pairs(one, 16, images=100)] == [32, 32, 6]  # never over two
     assert [p for c in chunk_pairs(small, 4) for p in c] == small
+
+
+def test_chunks_of_a_dense_list_hold_few_images():
+    """All pairs of 20 images: every chunk holds at most CHUNK_IMAGES images' features."""
+    dense = [(f"im{i}", f"im{j}") for i in range(20) for j in range(i + 1, 20)]
+    chunks = chunk_pairs(dense)
+    assert [p for c in chunks for p in c] == dense
+    assert max(len({name for pair in c for name in pair}) for c in chunks) == CHUNK_IMAGES
