@@ -56,6 +56,21 @@ static inline vf exp2v(vf x)
     return p * (vf)(whole << 23);
 }
 
+/* log(1 + e^x) = max(x, 0) + log1p(e^-|x|), log1p(z) = 2 atanh(z / (2 + z)) by its series to
+   the 11th power (z in (0, 1]: absolute error < 2e-7). Above 20 it is x to float precision,
+   as PyTorch's softplus makes it. */
+static inline vf softplus(vf x)
+{
+    const vf magnitude = (vf)((vi)x & 0x7fffffff);
+    const vf z = exp2v(magnitude * (float)-M_LOG2E), s = z / (2.0f + z), s2 = s * s;
+    vf series = s2 * (1.0f / 11.0f) + 1.0f / 9.0f;
+    series = series * s2 + 1.0f / 7.0f;
+    series = series * s2 + 1.0f / 5.0f;
+    series = series * s2 + 1.0f / 3.0f;
+    series = series * s2 + 1.0f;
+    return select(x > 0.0f, x, splat(0.0f)) + 2.0f * s * series;
+}
+
 /* u (into out's right half), B, C and delta (into work) of one sequence's rows. */
 static void project(const float *u0, const float *conv_w, const float *conv_b, const float *x_w,
                     const float *dt_w, const float *dt_b, float *out, float *work, long length,
@@ -91,10 +106,8 @@ static void project(const float *u0, const float *conv_w, const float *conv_b, c
             vf a = load(dt_b + j0);
             for (long q = 0; q < R; q++)
                 a += load(dt_w + q * d + j0) * proj[q];
-            store(delta + j0, a);
+            store(delta + j0, softplus(a));
         }
-        for (long j = 0; j < d; j++) /* softplus, as PyTorch: linear above 20 (libmvec) */
-            delta[j] = delta[j] > 20.0f ? delta[j] : log1pf(expf(delta[j]));
     }
 }
 
