@@ -23,6 +23,15 @@ pair and faulted 17 k pages a pair back in (64 query pairs: 19.6 s against 14.9 
 The first fix (a fixed 4 MiB mmap threshold: big blocks mapped and
 unmapped each time) bounded the peak as well but paid a page fault per 4 KiB of every big
 temporary (docs/throughput.md has the figures).
+
+The same call also bounds oneDNN's primitive cache, which PyTorch's CPU GELU fills with one
+just-in-time compiled kernel per input shape (about 43 KiB each, 1,024 kept by default). With
+pruning, nearly every pair brings new shapes: MambaGlue's resident size crept by ~28 MiB over
+4,000 random pairs (2 threads, 1,024 keypoints), and 1,024 GELUs of distinct shapes kept 44 MiB
+against 5-8 MiB with the cache at ONEDNN_CACHE_CAPACITY. It sets the environment variable oneDNN
+reads when it first builds a primitive, unless the user has set it: so it takes effect only if
+no oneDNN primitive ran in the process before (as in `match_features`, whose chunk matcher calls
+`bound_heap` before its model runs).
 """
 
 from __future__ import annotations
@@ -38,6 +47,7 @@ M_TRIM_THRESHOLD, M_MMAP_THRESHOLD = -1, -3  # from <malloc.h>
 HEAP_BLOCK_LIMIT = 256 * 1024 * 1024  # bytes: smaller blocks come from the heap, and are reused
 NEVER_TRIM = 2**31 - 1  # free() leaves the heap's top alone; trim() returns pages instead
 SLACK_MIB = 128  # growth of the resident size `bound()` lets pass: about one pair's temporaries
+ONEDNN_CACHE_CAPACITY = 64  # oneDNN primitives kept: a layer's shapes, not a whole run's
 PAGE_BYTES = os.sysconf("SC_PAGE_SIZE") if hasattr(os, "sysconf") else 4096
 
 _libc: ctypes.CDLL | None = None
@@ -57,13 +67,15 @@ def _glibc() -> ctypes.CDLL | None:
 
 def bound_heap() -> bool:
     """Set this process's malloc to reuse heap blocks and never trim on free (once); whether
-    it was set. Returns False (and changes nothing) where the C library is not glibc.
+    it was set. Returns False (and changes nothing) where the C library is not glibc. Also
+    bounds oneDNN's primitive cache (see above), whatever the C library.
 
     Setting either option explicitly also turns glibc's dynamic thresholds off (mallopt(3)).
     Call `bound()` after each unit of work (or `trim()`), or the freed pages stay with the
     process.
     """
     global _libc, _trimmed_at
+    os.environ.setdefault("ONEDNN_PRIMITIVE_CACHE_CAPACITY", str(ONEDNN_CACHE_CAPACITY))
     if _libc is not None:
         return True
     libc = _glibc()

@@ -66,3 +66,38 @@ def test_bound_trims_only_past_its_slack():
     assert probe("bound", "bound", 64)[1] < 8  # 64 MiB of growth: kept for the next pair
     big = memory.SLACK_MIB + 64
     assert probe("bound", "bound", big)[1] >= big - 8  # past the slack: given back
+
+
+GELU_SHAPES = """
+import os
+import sys
+import torch
+import torch.nn.functional as F
+from mambaglue_loc import memory
+
+if sys.argv[1] == "default":  # oneDNN's own default, set first: bound_heap keeps a user's value
+    os.environ["ONEDNN_PRIMITIVE_CACHE_CAPACITY"] = "1024"
+memory.bound_heap()
+torch.set_num_threads(1)
+with torch.inference_mode():
+    F.gelu(torch.randn(1, 8, 256))
+    memory.trim()
+    before = memory._resident_mib()
+    for n in range(300, 1324):  # a new shape each call, as pruned pairs bring
+        F.gelu(torch.randn(1, n, 256))
+    memory.trim()
+print(memory._resident_mib() - before)
+"""
+
+
+@pytest.mark.skipif(not sys.platform.startswith("linux"), reason="glibc's malloc only")
+def test_gelu_of_many_shapes_keeps_little_after_bound_heap():
+    """PyTorch's CPU GELU (oneDNN) keeps a compiled kernel per shape; bound_heap caps that."""
+
+    def growth(mode: str) -> int:
+        run = [sys.executable, "-c", GELU_SHAPES, mode]
+        return int(subprocess.run(run, capture_output=True, text=True, check=True).stdout)
+
+    if growth("default") < 16:
+        pytest.skip("this torch build's GELU keeps no per-shape kernels: nothing to bound")
+    assert growth("bound") < 12
