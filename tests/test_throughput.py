@@ -17,6 +17,23 @@ def test_random_pairs_are_distinct_and_seeded():
         throughput.random_pairs(names, 191)
 
 
+def test_fresh_measures_again_what_it_is_asked_and_keeps_the_rest(tmp_path):
+    path = tmp_path / "results.json"
+    path.write_text(json.dumps({"pairs|a": {"v": 1}, "memory|b": {"v": 2}}))
+    results = throughput.Results(path, fresh=True)
+    calls = []
+
+    def measure():
+        calls.append(1)
+        return {"v": 3}
+
+    assert results.get("pairs|a", measure) == {"v": 3}
+    assert results.get("pairs|a", measure) == {"v": 3} and len(calls) == 1  # once per run
+    assert json.loads(path.read_text()) == {"pairs|a": {"v": 3}, "memory|b": {"v": 2}}
+    report_only = throughput.Results(path, fresh=True, measure=False)
+    assert report_only.get("memory|b", measure) == {"v": 2} and len(calls) == 1
+
+
 def test_quick_run_table_and_resume(tmp_path, monkeypatch):
     output, workdir = tmp_path / "throughput.md", tmp_path / "work"
     argv = ["--quick", "--workdir", str(workdir), "--output", str(output)]

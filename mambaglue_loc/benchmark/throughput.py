@@ -217,22 +217,26 @@ def run_worker(task: dict, checkout: Path, threads: int, timeout: float | None =
 
 class Results:
     """Finished measurements in `workdir/results.json`, saved after each one (resumable). With
-    `measure=False` nothing is measured: a missing result is None and its row is left out."""
+    `fresh`, what this run asks for is measured again (the file keeps the other sections'
+    results); with `measure=False` nothing is measured: a missing result is None and its row is
+    left out."""
 
     def __init__(self, path: Path, fresh: bool = False, measure: bool = True):
         self.path = path
-        self.measure = measure
-        self.data: dict[str, dict] = {}
-        if path.exists() and not fresh:
-            self.data = json.loads(path.read_text())
+        self.fresh, self.measure = fresh, measure
+        self.measured: set[str] = set()  # in this run
+        self.data: dict[str, dict] = json.loads(path.read_text()) if path.exists() else {}
 
     def get(self, key: str, measure) -> dict | None:
-        if key not in self.data:
-            if not self.measure:
-                logger.info("Not measured yet, left out: %s", key)
-                return None
-            self.data[key] = measure()
-            io.write_text_atomic(self.path, json.dumps(self.data, indent=1))
+        redo = self.fresh and self.measure and key not in self.measured
+        if key in self.data and not redo:
+            return self.data[key]
+        if not self.measure:
+            logger.info("Not measured yet, left out: %s", key)
+            return None
+        self.data[key] = measure()
+        self.measured.add(key)
+        io.write_text_atomic(self.path, json.dumps(self.data, indent=1))
         return self.data[key]
 
 
@@ -662,7 +666,9 @@ def main(argv: list[str] | None = None) -> dict:
         help="default: both (MambaGlue on `large` takes about 20 min)",
     )
     parser.add_argument("--quick", action="store_true", help="tiny scene, CI-size smoke test")
-    parser.add_argument("--fresh", action="store_true", help="ignore finished measurements")
+    parser.add_argument(
+        "--fresh", action="store_true", help="measure again what this run asks for"
+    )
     parser.add_argument(
         "--report-only", action="store_true", help="measure nothing: report what is finished"
     )
