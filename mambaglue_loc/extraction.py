@@ -59,13 +59,14 @@ def _names_from(image_list: list[str] | str | Path) -> list[str]:
 
 
 def decode_image(data: bytes, name: str | Path, grayscale: bool = True) -> np.ndarray:
-    """An image file's bytes as uint8, as `cv2.imread` reads it (EXIF orientation included):
-    the bytes travel to a Ray worker, the file need not be there."""
+    """An image file's bytes as uint8, as `cv2.imread` reads it (EXIF orientation included),
+    grayscale H x W or RGB H x W x 3: the bytes travel to a Ray worker, the file need not be
+    there."""
     flag = cv2.IMREAD_GRAYSCALE if grayscale else cv2.IMREAD_COLOR
     image = cv2.imdecode(np.frombuffer(data, np.uint8), flag) if data else None
     if image is None:
         raise ValueError(f"Cannot read image {name} (corrupt or unsupported format)")
-    return image
+    return image if grayscale else cv2.cvtColor(image, cv2.COLOR_BGR2RGB)
 
 
 def resize_image(image: np.ndarray, resize_max: int | None, force: bool = False) -> np.ndarray:
@@ -79,8 +80,9 @@ def resize_image(image: np.ndarray, resize_max: int | None, force: bool = False)
     return cv2.resize(image, size, interpolation=interp)
 
 
-def build_extractor(conf: dict):
-    """Instantiate the extractor of `conf["model"]`; unknown options are an error, not ignored."""
+def build_extractor(conf: dict, preprocessing: dict | None = None):
+    """Instantiate the extractor of `conf["model"]`; unknown options are an error, not ignored,
+    and so are images of the wrong kind (`preprocessing["grayscale"]`) for it."""
     model_conf = dict(conf["model"])
     name = model_conf.pop("name")
     if name not in EXTRACTORS:
@@ -89,11 +91,17 @@ def build_extractor(conf: dict):
     unknown = set(model_conf) - set(cls.default_conf)
     if unknown:
         raise ValueError(f"Unknown options {sorted(unknown)} for extractor {name!r}")
+    if preprocessing is not None and preprocessing["grayscale"] != cls.grayscale:
+        kind = "grayscale" if cls.grayscale else "RGB"
+        raise ValueError(
+            f"The {name} extractor takes {kind} images: set preprocessing grayscale: "
+            f"{str(cls.grayscale).lower()}"
+        )
     return cls(model_conf)
 
 
 def extract_image(extractor, image: np.ndarray, preprocessing: dict) -> dict[str, np.ndarray]:
-    """Features of one grayscale uint8 image in the file layout, in original-image pixels."""
+    """Features of one uint8 image (grayscale or RGB) in the file layout, in original pixels."""
     h, w = image.shape[:2]
     resized = resize_image(image, preprocessing["resize_max"], preprocessing["resize_force"])
     pred = extractor(resized)
@@ -138,8 +146,6 @@ def extract_features(
     if "model" not in conf:
         raise ValueError(f"Extractor conf needs a 'model' entry: {conf}")
     preprocessing = merge(default_preprocessing, conf.get("preprocessing"))
-    if not preprocessing["grayscale"]:
-        raise ValueError("The SIFT extractors work on grayscale images only (grayscale: true)")
     image_dir = Path(image_dir)
     if feature_path is None:
         if export_dir is None:
@@ -153,7 +159,7 @@ def extract_features(
         raise FileNotFoundError(
             f"{len(missing)} image(s) of the list are not in {image_dir}, e.g. {missing[0]!r}"
         )
-    build_extractor(conf)  # a bad conf fails here, not in a Ray actor
+    build_extractor(conf, preprocessing)  # a bad conf or missing weights fail here, not later
 
     with (
         distributed.connect(
@@ -194,7 +200,7 @@ class _ChunkExtractor:
     whose files' bytes come as `{name: bytes}` (`image_dir` only names them in errors)."""
 
     def __init__(self, conf: dict, preprocessing: dict, image_dir: Path):
-        self.extractor = build_extractor(conf)
+        self.extractor = build_extractor(conf, preprocessing)
         self.preprocessing = preprocessing
         self.image_dir = image_dir
 
@@ -204,7 +210,9 @@ class _ChunkExtractor:
         out: list[dict | ValueError] = []
         for name in names:
             try:
-                image = decode_image(images[name], self.image_dir / name)
+                image = decode_image(
+                    images[name], self.image_dir / name, self.preprocessing["grayscale"]
+                )
             except ValueError as error:
                 out.append(error)
                 break

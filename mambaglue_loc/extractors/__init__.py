@@ -1,7 +1,11 @@
-"""Local feature extractors: each a small class with a `default_conf` and `__call__(image)`."""
+"""Local feature extractors: each a small class with a `default_conf`, `grayscale` (which images
+it takes) and `__call__(image)`. SIFT is OpenCV's or COLMAP's; ALIKED and DISK are kornia's
+networks with the released weights (mambaglue_loc.released), built only when asked for."""
 
+from .aliked import ALIKED
+from .disk import DISK
 from .sift import SIFT, SIFTColmap
 
-EXTRACTORS = {"sift": SIFT, "sift-colmap": SIFTColmap}
+EXTRACTORS = {"sift": SIFT, "sift-colmap": SIFTColmap, "aliked": ALIKED, "disk": DISK}
 
-__all__ = ["EXTRACTORS", "SIFT", "SIFTColmap"]
+__all__ = ["ALIKED", "DISK", "EXTRACTORS", "SIFT", "SIFTColmap"]

@@ -33,6 +33,7 @@ class SIFT:
         "edge_threshold": 10,
         "n_octave_layers": 3,
     }
+    grayscale = True  # takes grayscale images
 
     def __init__(self, conf: dict | None = None):
         self.conf = {**self.default_conf, **(conf or {})}
@@ -71,6 +72,7 @@ class SIFTColmap:
     """COLMAP's SIFT through pycolmap's `FeatureExtractor` (pycolmap >= 3.12 API), on the CPU."""
 
     default_conf = {"max_keypoints": 2048, "rootsift": True}
+    grayscale = True
 
     def __init__(self, conf: dict | None = None):
         import pycolmap

@@ -18,6 +18,7 @@ from __future__ import annotations
 
 import logging
 import math
+import re
 from pathlib import Path
 
 import torch
@@ -37,8 +38,18 @@ PARTNER_SLOPE, PARTNER_OFFSET = 6.0, 3.2
 
 WEIGHTS_DIR = Path(__file__).resolve().parents[1] / "weights"
 
-# Per-feature defaults: what a shipped weight set was trained on.
-FEATURES = {"sift": {"input_dim": 128, "add_scale_ori": True, "descriptor_layout": (4, 4, 8)}}
+# Per-feature defaults: what a weight set was trained on. Learned features take LightGlue's
+# released size (d 256, 9 layers), so that its released weights fit.
+PAPER_SIZE = {"descriptor_dim": 256, "n_layers": 9, "num_heads": 4, "add_scale_ori": False}
+FEATURES = {
+    "sift": {"input_dim": 128, "add_scale_ori": True, "descriptor_layout": (4, 4, 8)},
+    "aliked": {"input_dim": 128, **PAPER_SIZE},
+    "disk": {"input_dim": 128, **PAPER_SIZE},
+}
+
+# LightGlue's released weights (`weights="released:aliked_lightglue"`), run by this code.
+RELEASED_PREFIX = "released:"
+RELEASED = {"aliked_lightglue": "aliked", "disk_lightglue": "disk"}
 
 # Conf keys that change the parameters; a weights file must agree with the model on them.
 ARCHITECTURE_KEYS = (
@@ -660,6 +671,8 @@ class MambaGlue(nn.Module):
     # -- weights --------------------------------------------------------------------------
     @staticmethod
     def _read_weights(weights: str | Path) -> dict:
+        if isinstance(weights, str) and weights.startswith(RELEASED_PREFIX):
+            return read_released_lightglue(weights[len(RELEASED_PREFIX) :])
         path = Path(weights)
         if not path.suffix:
             path = WEIGHTS_DIR / f"{weights}.pth"
@@ -692,7 +705,8 @@ class MambaGlue(nn.Module):
             self.load_state_dict(state)
         except RuntimeError as error:
             raise ValueError(f"Weights {path} do not fit the model: {error}") from None
-        logger.info("Loaded %s weights from %s", self.preset_name, path)
+        source = checkpoint.get("source", "trained here")
+        logger.info("Loaded %s weights from %s (%s)", self.preset_name, path, source)
 
     # -- inputs ---------------------------------------------------------------------------
     def _prepare(self, image: dict, which: str) -> dict:
@@ -885,9 +899,10 @@ class MambaGlue(nn.Module):
         return self._output(*out0, *out1, stop=i + 1)
 
     def _should_stop(self, c0, c1, mask0, mask1, layer_index: int) -> bool:
-        """Exit test: every pair has more than alpha of its points confident (c > lambda_n)."""
+        """Exit test: every pair has more than alpha of its points confident (c >= lambda_n,
+        LightGlue's test)."""
         threshold = self.confidence_thresholds[layer_index]
-        confident = torch.cat([c0 > threshold, c1 > threshold], 1).float()
+        confident = torch.cat([c0 >= threshold, c1 >= threshold], 1).float()
         if mask0 is None:
             ratio = confident.mean(1)
         else:
@@ -948,6 +963,40 @@ def unsort_assignment(scores: torch.Tensor, inv0: torch.Tensor, inv1: torch.Tens
     cols = torch.cat([inv1, inv1.new_full((b, 1), n1 - 1)], 1)
     scores = scores.gather(1, rows[:, :, None].expand(-1, -1, n1))
     return scores.gather(2, cols[:, None, :].expand(-1, m1, -1))
+
+
+def read_released_lightglue(name: str) -> dict:
+    """LightGlue's released weights `name` (a key of RELEASED) as a checkpoint of this code:
+    the same modules under this file's names, their architecture in `conf`."""
+    from ..released import SOURCE, weights_path
+
+    if name not in RELEASED:
+        raise ValueError(f"Unknown released LightGlue weights {name!r}; known: {sorted(RELEASED)}")
+    path = weights_path(name)
+    state = load_torch_file(path, "released weights")
+    conf = {**FEATURES[RELEASED[name]], "mixer": "attention", "confidence_head": "linear"}
+    return {"model": released_lightglue_state(state), "conf": conf, "path": path, "source": SOURCE}
+
+
+def released_lightglue_state(state: dict) -> dict:
+    """cvg/LightGlue's parameter names -> this file's. Both of its layouts occur in the files
+    (`self_attn.{i}` and `transformers.{i}.self_attn`); `log_assignment.{i}.r` is unused there."""
+    renames = [
+        (r"^(?:transformers\.(\d+)\.self_attn|self_attn\.(\d+))\.ffn\.", r"layers.\1\2.mixer.ffn."),
+        (r"^(?:transformers\.(\d+)\.self_attn|self_attn\.(\d+))\.", r"layers.\1\2.mixer.attention."),
+        (r"^(?:transformers\.(\d+)\.cross_attn|cross_attn\.(\d+))\.", r"layers.\1\2.cross."),
+        (r"^token_confidence\.(\d+)\.token\.0\.", r"confidence.\1.net."),
+    ]
+    out = {}
+    for key, value in state.items():
+        if re.fullmatch(r"log_assignment\.\d+\.r", key):
+            continue
+        for pattern, replacement in renames:
+            key, count = re.subn(pattern, replacement, key)
+            if count:
+                break
+        out[key] = value
+    return out
 
 
 class LightGlue(MambaGlue):
