@@ -982,16 +982,18 @@ def released_lightglue_state(state: dict) -> dict:
     """cvg/LightGlue's parameter names -> this file's. Both of its layouts occur in the files
     (`self_attn.{i}` and `transformers.{i}.self_attn`); `log_assignment.{i}.r` is unused there."""
     renames = [
-        (r"^(?:transformers\.(\d+)\.self_attn|self_attn\.(\d+))\.ffn\.", r"layers.\1\2.mixer.ffn."),
-        (r"^(?:transformers\.(\d+)\.self_attn|self_attn\.(\d+))\.", r"layers.\1\2.mixer.attention."),
-        (r"^(?:transformers\.(\d+)\.cross_attn|cross_attn\.(\d+))\.", r"layers.\1\2.cross."),
+        (r"^(self_attn|cross_attn)\.(\d+)\.", r"transformers.\2.\1."),  # the older layout
+        (r"^transformers\.(\d+)\.self_attn\.ffn\.", r"layers.\1.mixer.ffn."),
+        (r"^transformers\.(\d+)\.self_attn\.", r"layers.\1.mixer.attention."),
+        (r"^transformers\.(\d+)\.cross_attn\.", r"layers.\1.cross."),
         (r"^token_confidence\.(\d+)\.token\.0\.", r"confidence.\1.net."),
     ]
     out = {}
     for key, value in state.items():
         if re.fullmatch(r"log_assignment\.\d+\.r", key):
             continue
-        for pattern, replacement in renames:
+        key = re.sub(*renames[0], key)
+        for pattern, replacement in renames[1:]:
             key, count = re.subn(pattern, replacement, key)
             if count:
                 break
