@@ -33,6 +33,37 @@ CHUNK_SIZE = 16  # pairs per chunk: seconds of MambaGlue, a lost chunk costs lit
 CHUNK_IMAGES = 12  # images per chunk: their features, ~1 MB each at 2,048 keypoints, are in flight
 
 
+# The matcher a pipeline takes for an extractor's features when none is named.
+DEFAULT_MATCHERS = {"sift": "mambaglue", "aliked": "aliked+lightglue", "disk": "disk+lightglue"}
+
+
+def default_matcher(extractor: str | dict) -> str:
+    """The matcher preset for the features of `extractor` (a preset name or conf)."""
+    return DEFAULT_MATCHERS[_features_of(extractor)]
+
+
+def check_features(matcher: str | dict, extractor: str | dict) -> None:
+    """Refuse a learned matcher on features its weights were not trained for: the descriptors
+    have the same size (SIFT, ALIKED and DISK: 128), so it would run, and match badly."""
+    model = resolve("matchers", matcher)["model"]
+    trained_for, features = model.get("features"), _features_of(extractor)
+    if model.get("name") == "learned" and trained_for != features:
+        name = matcher if isinstance(matcher, str) else model.get("preset")
+        raise ValueError(
+            f"The matcher {name} has weights for {trained_for} features, not {features}: "
+            f"with these features use --matcher {DEFAULT_MATCHERS[features]}"
+        )
+
+
+def _features_of(extractor: str | dict) -> str:
+    from .extractors import EXTRACTORS
+
+    name = resolve("extractors", extractor)["model"]["name"]
+    if name not in EXTRACTORS:
+        raise ValueError(f"Unknown extractor {name!r}; known: {', '.join(EXTRACTORS)}")
+    return EXTRACTORS[name].features
+
+
 def dedupe_pairs(pairs: Sequence[tuple[str, str]]) -> list[tuple[str, str]]:
     """Pairs in input order without repeats, a pair and its reverse counted once, no self-pairs."""
     seen: set[tuple[str, str]] = set()

@@ -38,8 +38,8 @@ from mambaglue_loc.io import (
     write_text_atomic,
 )
 from mambaglue_loc.lock import locked
+from mambaglue_loc.matching import check_features, match_features
 from mambaglue_loc.matching import confs as matcher_confs
-from mambaglue_loc.matching import match_features
 from mambaglue_loc.presets import load_preset, merge
 
 logger = logging.getLogger("pipelines.aachen")
@@ -123,6 +123,7 @@ def _run(
         raise ValueError(f"Unknown matcher {matcher!r}; presets: {sorted(matcher_confs)}")
     if conf["extractor"] not in extractor_confs:
         raise ValueError(f"Unknown extractor {conf['extractor']!r}: {sorted(extractor_confs)}")
+    check_features(matcher, conf["extractor"])
     outputs = Path(outputs if outputs is not None else conf["outputs"])
     outputs.mkdir(parents=True, exist_ok=True)
     timings: dict[str, float] = {}

@@ -1,6 +1,6 @@
 """Your own photos: SfM from scratch, then localization of new photos against the model.
 
-    python -m pipelines.sfm --images DIR [--matcher mambaglue] [--outputs DIR]
+    python -m pipelines.sfm --images DIR [--extractor aliked] [--matcher M] [--outputs DIR]
         [--pairs auto|exhaustive|retrieval] [--num_matched K] [--queries DIR_OR_LIST]
         [--seed S] [--threads T] [--ground_truth POSES] [--report]
 
@@ -28,8 +28,8 @@ from mambaglue_loc import evaluation, localization, pairs, triangulation
 from mambaglue_loc.extraction import IMAGE_EXTENSIONS, extract_features
 from mambaglue_loc.extraction import confs as extractor_confs
 from mambaglue_loc.io import parse_pairs, parse_queries_with_intrinsics, write_text_atomic
+from mambaglue_loc.matching import check_features, default_matcher, match_features
 from mambaglue_loc.matching import confs as matcher_confs
-from mambaglue_loc.matching import match_features
 from mambaglue_loc.presets import load_preset, merge
 from pipelines.aachen import record_timings, timed
 
@@ -186,6 +186,7 @@ def run(
     images: Path,
     outputs: Path | None = None,
     *,
+    extractor: str | None = None,
     matcher: str | None = None,
     pairs_mode: str | None = None,
     num_matched: int | None = None,
@@ -200,6 +201,7 @@ def run(
     """Run the whole flow; returns the paths it wrote, the summary and the timings."""
     conf = merge(load_preset("pipelines", "sfm"), conf)
     overrides = {
+        "extractor": extractor,
         "matcher": matcher,
         "pairs": pairs_mode,
         "num_matched": num_matched,
@@ -208,10 +210,13 @@ def run(
         "camera_mode": camera_mode,
     }
     conf.update({k: v for k, v in overrides.items() if v is not None})
-    if conf["matcher"] not in matcher_confs:
-        raise ValueError(f"Unknown matcher {conf['matcher']!r}; presets: {sorted(matcher_confs)}")
     if conf["extractor"] not in extractor_confs:
         raise ValueError(f"Unknown extractor {conf['extractor']!r}: {sorted(extractor_confs)}")
+    if conf["matcher"] is None:
+        conf["matcher"] = default_matcher(conf["extractor"])
+    if conf["matcher"] not in matcher_confs:
+        raise ValueError(f"Unknown matcher {conf['matcher']!r}; presets: {sorted(matcher_confs)}")
+    check_features(conf["matcher"], conf["extractor"])
     if conf["pairs"] not in PAIRS_MODES:
         raise ValueError(f"Unknown pairs mode {conf['pairs']!r}: {PAIRS_MODES}")
     images = Path(images)
@@ -420,7 +425,15 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--images", type=Path, required=True, help="folder of photos")
     parser.add_argument("--outputs", type=Path, default=Path(defaults["outputs"]))
-    parser.add_argument("--matcher", default=defaults["matcher"], choices=sorted(matcher_confs))
+    parser.add_argument(
+        "--extractor", default=defaults["extractor"], choices=sorted(extractor_confs)
+    )
+    parser.add_argument(
+        "--matcher",
+        default=defaults["matcher"],
+        choices=sorted(matcher_confs),
+        help="default: the extractor's (aliked+lightglue, disk+lightglue, SIFT: mambaglue)",
+    )
     parser.add_argument("--pairs", default=defaults["pairs"], choices=PAIRS_MODES)
     parser.add_argument("--num_matched", type=int, default=defaults["num_matched"])
     parser.add_argument("--queries", type=Path, help="folder of photos, or a query list")

@@ -1,6 +1,7 @@
 """Local feature extractors: each a small class with a `default_conf`, `grayscale` (which images
-it takes) and `__call__(image)`. SIFT is OpenCV's or COLMAP's; ALIKED and DISK are kornia's
-networks with the released weights (mambaglue_loc.released), built only when asked for."""
+it takes), `features` (which matcher weights fit them) and `__call__(image)`. SIFT is OpenCV's
+or COLMAP's; ALIKED and DISK are kornia's networks with the released weights
+(mambaglue_loc.released)."""
 
 from .aliked import ALIKED
 from .disk import DISK

@@ -23,6 +23,7 @@ class ALIKED:
         "nms_radius": 2,
     }
     grayscale = False  # takes RGB images
+    features = "aliked"  # the matchers' weights for these features
 
     def __init__(self, conf: dict | None = None):
         import kornia.feature

@@ -18,6 +18,7 @@ from .sift import empty_features
 class DISK:
     default_conf = {"max_keypoints": 2048, "nms_window_size": 5, "detection_threshold": 0.0}
     grayscale = False  # takes RGB images
+    features = "disk"  # the matchers' weights for these features
 
     def __init__(self, conf: dict | None = None):
         import kornia.feature

@@ -34,6 +34,7 @@ class SIFT:
         "n_octave_layers": 3,
     }
     grayscale = True  # takes grayscale images
+    features = "sift"  # the matchers' weights for these features
 
     def __init__(self, conf: dict | None = None):
         self.conf = {**self.default_conf, **(conf or {})}
@@ -73,6 +74,7 @@ class SIFTColmap:
 
     default_conf = {"max_keypoints": 2048, "rootsift": True}
     grayscale = True
+    features = "sift"  # the matchers' weights for these features
 
     def __init__(self, conf: dict | None = None):
         import pycolmap

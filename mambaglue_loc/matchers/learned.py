@@ -25,6 +25,7 @@ import torch
 
 from ..models.mambaglue import PRESETS
 from ..precision import autocast
+from ..released import MissingWeightsError
 
 logger = logging.getLogger(__name__)
 
@@ -63,6 +64,8 @@ class LearnedMatcher(torch.nn.Module):
                 model_conf["weights"] = conf["weights"]
             try:
                 self.net = cls(features=conf["features"], **model_conf)
+            except MissingWeightsError:
+                raise  # released weights: it says which package to install
             except FileNotFoundError as error:
                 raise FileNotFoundError(
                     f"The {conf['preset']} matcher has no trained weights for "

@@ -71,6 +71,7 @@ MODEL_OVERRIDES = ("depth_confidence", "width_confidence", "filter_threshold")
 class MambaGlueMatcher(BaseModel):
     default_conf = {
         "name": "mambaglue",  # hloc's module name; ignored here
+        "matcher": None,  # one of our matcher presets, e.g. "aliked+lightglue": sets the 3 below
         "preset": "mambaglue",  # mambaglue | lightglue
         "features": "sift",  # the shipped weight set
         "weights": None,  # another weights name or path
@@ -101,7 +102,10 @@ class MambaGlueMatcher(BaseModel):
             )
         overrides = {k: conf[k] for k in MODEL_OVERRIDES if conf[k] is not None}
         keys = ("preset", "features", "weights", "allow_random_weights", "precision")
-        self.matcher = LearnedMatcher({**{k: conf[k] for k in keys}, "model": overrides})
+        matcher_conf = {k: conf[k] for k in keys}
+        if conf["matcher"] is not None:
+            matcher_conf.update(_learned_preset(conf["matcher"]))
+        self.matcher = LearnedMatcher({**matcher_conf, "model": overrides})
         self.net = self.matcher.net
         if self.net.conf["add_scale_ori"]:
             # a new list: old hloc versions keep `required_inputs` as the shared class attribute
@@ -147,6 +151,17 @@ class MambaGlueMatcher(BaseModel):
             "matches1": pred["matches1"],
             "matching_scores1": pred["matching_scores1"].float(),
         }
+
+
+def _learned_preset(name: str) -> dict:
+    """preset, features and weights of one of our learned matcher presets (configs/matchers)."""
+    from ..matching import confs
+
+    model = confs.get(name, {}).get("model", {})
+    if model.get("name") != "learned":
+        learned = sorted(k for k, v in confs.items() if v["model"]["name"] == "learned")
+        raise ValueError(f"matcher {name!r} is none of our learned matchers: {learned}")
+    return {k: model[k] for k in ("preset", "features", "weights") if k in model}
 
 
 def register(name: str = "mambaglue") -> type:

@@ -1,6 +1,6 @@
 # Defaults of `python -m pipelines.sfm` (your own photos -> SfM -> localization); options win.
-extractor: sift            # a preset of configs/extractors/
-matcher: mambaglue         # a preset of configs/matchers/
+extractor: aliked          # a preset of configs/extractors/: learned features work on real photos
+matcher: null              # a preset of configs/matchers/; null: the extractor's (aliked+lightglue)
 outputs: outputs/sfm
 pairs: auto                # exhaustive up to exhaustive_max images, VLAD retrieval above
 exhaustive_max: 30         # 30 images = 435 pairs; retrieval pairs each image with num_matched
