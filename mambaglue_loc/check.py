@@ -11,19 +11,17 @@ exit status 1; warnings (self-pairs, duplicates, files an interrupted run left) 
 
 from __future__ import annotations
 
-import argparse
 import errno
 import fcntl
 import json
 import os
-import sys
 from dataclasses import dataclass, field
 from pathlib import Path
 
 import h5py
 import numpy as np
 
-from . import io
+from . import cli, io
 from .evaluation import parse_pose_line
 from .lock import lock_path
 
@@ -362,10 +360,10 @@ def check(path: str | Path, features: Path | None = None, pairs: Path | None = N
 
 
 def main(argv: list[str] | None = None) -> int:
-    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("path", type=Path, help="an outputs folder, or one file")
-    parser.add_argument("--features", type=Path, help="features file the matches refer to")
-    parser.add_argument("--pairs", type=Path, help="pairs file the matches should cover")
+    parser = cli.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("path", type=cli.file_or_folder, help="an outputs folder, or one file")
+    parser.add_argument("--features", type=cli.file, help="features file the matches refer to")
+    parser.add_argument("--pairs", type=cli.file, help="pairs file the matches should cover")
     args = parser.parse_args(argv)
     report = check(args.path, args.features, args.pairs)
     for line in report.problems:
@@ -377,4 +375,4 @@ def main(argv: list[str] | None = None) -> int:
 
 
 if __name__ == "__main__":
-    sys.exit(main())
+    cli.run(main)

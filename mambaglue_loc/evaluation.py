@@ -9,13 +9,14 @@ Conditions (day, night) come from the folder of each ground-truth name (`query/d
 
 from __future__ import annotations
 
-import argparse
 import json
 import logging
 from pathlib import Path
 
 import numpy as np
 
+from . import cli
+from .errors import InputError, MissingInputError
 from .io import write_text_atomic
 
 logger = logging.getLogger(__name__)
@@ -28,7 +29,7 @@ def read_poses(path: Path) -> dict[str, tuple[np.ndarray, np.ndarray]]:
     """`name qw qx qy qz tx ty tz` lines -> name -> (R cam_from_world 3x3, t 3)."""
     path = Path(path)
     if not path.exists():
-        raise FileNotFoundError(f"Poses file not found: {path}")
+        raise MissingInputError(f"Poses file not found: {path}")
     poses = {}
     for lineno, line in enumerate(path.read_text().splitlines(), 1):
         if not line.strip() or line.startswith("#"):
@@ -36,9 +37,9 @@ def read_poses(path: Path) -> dict[str, tuple[np.ndarray, np.ndarray]]:
         try:
             name, q, t = parse_pose_line(line)
         except ValueError as e:
-            raise ValueError(f"{path}:{lineno}: malformed pose line {line!r}: {e}") from e
+            raise InputError(f"{path}:{lineno}: malformed pose line {line!r}: {e}") from e
         if name in poses:
-            raise ValueError(f"{path}:{lineno}: duplicate pose for {name!r}")
+            raise InputError(f"{path}:{lineno}: duplicate pose for {name!r}")
         poses[name] = (quaternion_to_matrix(q), t)
     return poses
 
@@ -47,11 +48,11 @@ def parse_pose_line(line: str) -> tuple[str, np.ndarray, np.ndarray]:
     """(name, quaternion wxyz, translation) of a results line; ValueError says what is wrong."""
     parts = line.split()
     if len(parts) != 8:
-        raise ValueError(f"expected 8 fields, got {len(parts)}")
+        raise InputError(f"expected 8 fields, got {len(parts)}")
     q = np.array(parts[1:5], dtype=float)
     t = np.array(parts[5:8], dtype=float)
     if not np.isfinite(q).all() or not np.isfinite(t).all() or np.linalg.norm(q) == 0:
-        raise ValueError("non-finite values or a zero quaternion")
+        raise InputError("non-finite values or a zero quaternion")
     return parts[0], q, t
 
 
@@ -90,7 +91,7 @@ def query_errors(results: Path, ground_truth: Path) -> dict[str, tuple[float, fl
     truth = read_poses(ground_truth)
     by_basename = {name.split("/")[-1]: name for name in truth}
     if len(by_basename) != len(truth):
-        raise ValueError(f"Ground-truth basenames are not unique in {ground_truth}")
+        raise InputError(f"Ground-truth basenames are not unique in {ground_truth}")
     unknown = [n for n in estimates if n not in truth and n not in by_basename]
     if unknown:
         logger.warning("Results for images without ground truth, ignored: %s", unknown[:5])
@@ -150,11 +151,14 @@ def log_table(
     logger.info("Localization recall:\n%s", "\n".join([header, *rows]))
 
 
-if __name__ == "__main__":
-    logging.basicConfig(level=logging.INFO, format="[%(asctime)s %(levelname)s] %(message)s")
-    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--results", type=Path, required=True)
-    parser.add_argument("--ground_truth", type=Path, required=True, help="query_poses.txt")
+def main(argv: list[str] | None = None) -> dict[str, list[float]]:
+    parser = cli.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--results", type=cli.file, required=True)
+    parser.add_argument("--ground_truth", type=cli.file, required=True, help="query_poses.txt")
     parser.add_argument("--output", type=Path, help="default: recall.json next to results")
-    args = parser.parse_args()
-    evaluate(args.results, args.ground_truth, output=args.output)
+    args = parser.parse_args(argv)
+    return evaluate(args.results, args.ground_truth, output=args.output)
+
+
+if __name__ == "__main__":
+    cli.run(main)

@@ -7,7 +7,6 @@ Keypoints are detected on the image resized to `resize_max` and stored in ORIGIN
 
 from __future__ import annotations
 
-import argparse
 import functools
 import logging
 from pathlib import Path
@@ -15,7 +14,8 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from . import distributed, io
+from . import cli, distributed, io
+from .errors import InputError, MissingInputError
 from .extractors import EXTRACTORS
 from .presets import load_presets, merge, resolve
 
@@ -33,14 +33,14 @@ IMAGE_EXTENSIONS = (".jpg", ".jpeg", ".png", ".ppm", ".pgm", ".bmp", ".tif", ".t
 def list_image_names(image_dir: Path) -> list[str]:
     """Image names (paths relative to `image_dir`, '/'-separated) of all images below it."""
     if not image_dir.is_dir():
-        raise FileNotFoundError(f"Image folder not found: {image_dir}")
+        raise MissingInputError(f"Image folder not found: {image_dir}")
     names = sorted(
         p.relative_to(image_dir).as_posix()
         for p in image_dir.rglob("*")
         if p.suffix.lower() in IMAGE_EXTENSIONS and p.is_file()
     )
     if not names:
-        raise ValueError(f"No images ({', '.join(IMAGE_EXTENSIONS)}) found in {image_dir}")
+        raise InputError(f"No images ({', '.join(IMAGE_EXTENSIONS)}) found in {image_dir}")
     return names
 
 
@@ -48,13 +48,13 @@ def _names_from(image_list: list[str] | str | Path) -> list[str]:
     if isinstance(image_list, (str, Path)):
         path = Path(image_list)
         if not path.exists():
-            raise FileNotFoundError(f"Image list not found: {path}")
+            raise MissingInputError(f"Image list not found: {path}")
         # A plain list or a query list with intrinsics: the name is the first word.
         names = [line.split()[0] for line in path.read_text().splitlines() if line.strip()]
     else:
         names = list(image_list)
     if not names:
-        raise ValueError(f"The image list {image_list} is empty")
+        raise InputError(f"The image list {image_list} is empty")
     return list(dict.fromkeys(names))
 
 
@@ -64,7 +64,7 @@ def decode_image(data: bytes, name: str | Path, grayscale: bool = True) -> np.nd
     flag = cv2.IMREAD_GRAYSCALE if grayscale else cv2.IMREAD_COLOR
     image = cv2.imdecode(np.frombuffer(data, np.uint8), flag) if data else None
     if image is None:
-        raise ValueError(f"Cannot read image {name} (corrupt or unsupported format)")
+        raise InputError(f"Cannot read image {name} (corrupt or unsupported format)")
     return image
 
 
@@ -143,14 +143,14 @@ def extract_features(
     image_dir = Path(image_dir)
     if feature_path is None:
         if export_dir is None:
-            raise ValueError("Give export_dir or feature_path to extract_features")
+            raise InputError("Give export_dir or feature_path to extract_features")
         feature_path = Path(export_dir) / f"{conf.get('output', 'feats')}.h5"
     feature_path = Path(feature_path)
 
     names = list_image_names(image_dir) if image_list is None else _names_from(image_list)
     missing = [n for n in names if not (image_dir / n).is_file()]
     if missing:
-        raise FileNotFoundError(
+        raise MissingInputError(
             f"{len(missing)} image(s) of the list are not in {image_dir}, e.g. {missing[0]!r}"
         )
     build_extractor(conf)  # a bad conf fails here, not in a Ray actor
@@ -213,12 +213,12 @@ class _ChunkExtractor:
 
 
 def main(argv: list[str] | None = None) -> Path:
-    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--image_dir", type=Path, required=True)
+    parser = cli.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--image_dir", type=cli.folder, required=True)
     parser.add_argument("--export_dir", type=Path)
     parser.add_argument("--feature_path", type=Path)
     parser.add_argument("--conf", default="sift", choices=sorted(confs))
-    parser.add_argument("--image_list", type=Path, help="text file, one image name a line")
+    parser.add_argument("--image_list", type=cli.file, help="text file, one image name a line")
     parser.add_argument("--as_float", action="store_true", help="store float32, not float16")
     parser.add_argument("--overwrite", action="store_true")
     args = parser.parse_args(argv)
@@ -234,5 +234,4 @@ def main(argv: list[str] | None = None) -> Path:
 
 
 if __name__ == "__main__":
-    logging.basicConfig(level=logging.INFO, format="%(asctime)s %(levelname)s %(message)s")
-    main()
+    cli.run(main)

@@ -26,6 +26,7 @@ from pathlib import Path
 import h5py
 import numpy as np
 
+from .errors import InputError, MissingInputError, UnknownNameError
 from .lock import locked
 
 logger = logging.getLogger(__name__)
@@ -37,7 +38,7 @@ TMP_GROUP = ".incomplete"
 """Root-level scratch group that holds the item being written; never a valid image name."""
 
 
-class CorruptFileError(OSError):
+class CorruptFileError(InputError, OSError):
     """An HDF5 file that exists but cannot be opened (corrupt, truncated, not HDF5)."""
 
 
@@ -65,7 +66,7 @@ def parse_pairs(path: str | Path) -> list[tuple[str, str]]:
     for lineno, line in data_lines(path, "Pairs file"):
         parts = line.split()
         if len(parts) != 2:
-            raise ValueError(
+            raise InputError(
                 f"{path}:{lineno}: malformed pairs line {line!r}, expected 'name0 name1' "
                 "(image names cannot hold spaces)"
             )
@@ -78,7 +79,7 @@ def parse_pairs(path: str | Path) -> list[tuple[str, str]]:
 def check_image_name(name: str, where: str | Path) -> str:
     """An image name is a relative path inside the image folder: no `..`, not absolute."""
     if name.startswith(("/", "\\")) or ".." in name.replace("\\", "/").split("/"):
-        raise ValueError(f"{where}: image name {name!r} points outside the image folder")
+        raise InputError(f"{where}: image name {name!r} points outside the image folder")
     return name
 
 
@@ -86,7 +87,7 @@ def data_lines(path: str | Path, what: str) -> Iterable[tuple[int, str]]:
     """(line number, stripped line) of a text list, skipping blank lines and `#` comments."""
     path = Path(path)
     if not path.exists():
-        raise FileNotFoundError(f"{what} not found: {path}")
+        raise MissingInputError(f"{what} not found: {path}")
     with open(path) as f:
         for lineno, line in enumerate(f, 1):
             line = line.strip()
@@ -99,7 +100,7 @@ def write_pairs(path: str | Path, pairs: Iterable[tuple[str, str]]) -> Path:
     lines = []
     for name0, name1 in pairs:
         if any(c.isspace() for c in name0 + name1):
-            raise ValueError(f"Image names with whitespace cannot go in a pairs file: {name0!r}")
+            raise InputError(f"Image names with whitespace cannot go in a pairs file: {name0!r}")
         lines.append(f"{name0} {name1}\n")
     return write_text_atomic(path, "".join(lines))
 
@@ -137,7 +138,7 @@ def parse_queries_with_intrinsics(path: str | Path) -> list[tuple[str, object]]:
                 )
             camera = pycolmap.Camera(model=model, width=width, height=height, params=params)
         except ValueError as e:
-            raise ValueError(f"{path}:{lineno}: malformed query line {line!r}: {e}") from e
+            raise InputError(f"{path}:{lineno}: malformed query line {line!r}: {e}") from e
         queries.append((name, camera))
     return queries
 
@@ -219,11 +220,11 @@ def read_model(path: str | Path, what: str = "COLMAP model"):
 
     path = Path(path)
     if not path.is_dir():
-        raise FileNotFoundError(f"{what} folder not found: {path}")
+        raise MissingInputError(f"{what} folder not found: {path}")
     files = [f"{k}{ext}" for ext in (".bin", ".txt") for k in ("cameras", "images", "points3D")]
     if not any((path / f).exists() for f in files):
         others = sorted(p.name for p in path.iterdir())[:5]
-        raise ValueError(
+        raise InputError(
             f"No COLMAP model (cameras, images, points3D .bin or .txt) in {path}; it holds "
             f"{others or 'nothing'}. An NVM or other model must first be converted, e.g. with "
             "`colmap model_converter`."
@@ -231,7 +232,7 @@ def read_model(path: str | Path, what: str = "COLMAP model"):
     try:
         return pycolmap.Reconstruction(str(path))
     except Exception as e:  # pycolmap raises bare RuntimeErrors and ValueErrors of its own
-        raise ValueError(
+        raise InputError(
             f"Cannot read the {what} in {path} (pycolmap said: {e}); a truncated file, or an "
             "image whose camera, frame (its pose) or rig is missing, cause this"
         ) from e
@@ -251,17 +252,17 @@ def load_torch_file(
     try:
         obj = torch.load(path, map_location=map_location, weights_only=not trusted)
     except pickle.UnpicklingError as e:
-        raise ValueError(
+        raise InputError(
             f"Refused to load the {what} {path}: it holds Python objects besides tensors, and "
             f"unpickling them could run code (torch said: {str(e).splitlines()[0]}). "
             "Load only files you trust, through the option that says so."
         ) from None
     except (RuntimeError, EOFError, OSError, ValueError) as e:
-        raise ValueError(
+        raise InputError(
             f"Cannot read the {what} {path}: truncated, or not a torch file ({e})"
         ) from None
     if not isinstance(obj, dict):
-        raise ValueError(f"The {what} {path} holds a {type(obj).__name__}, not a dict")
+        raise InputError(f"The {what} {path} holds a {type(obj).__name__}, not a dict")
     return obj
 
 
@@ -273,7 +274,7 @@ def open_h5(path: str | Path, mode: str = "r") -> h5py.File:
     """Open an HDF5 file; a corrupt or truncated one raises `CorruptFileError` naming it."""
     path = Path(path)
     if mode == "r" and not path.exists():
-        raise FileNotFoundError(f"HDF5 file not found: {path}")
+        raise MissingInputError(f"HDF5 file not found: {path}")
     try:
         return h5py.File(str(path), mode)
     except OSError as e:
@@ -511,9 +512,9 @@ def read_features(
 
 def _feature_group(fd: h5py.File, path: str | Path, name: str) -> h5py.Group:
     if name not in fd or not isinstance(fd[name], h5py.Group):
-        raise KeyError(f"Image {name!r} is not in the features file {path}")
+        raise UnknownNameError(f"Image {name!r} is not in the features file {path}")
     if not isinstance(fd[name].get("keypoints"), h5py.Dataset):
-        raise ValueError(f"Image {name!r} in {path} has no 'keypoints' dataset")
+        raise InputError(f"Image {name!r} in {path} has no 'keypoints' dataset")
     return fd[name]
 
 
@@ -523,7 +524,7 @@ def validate_features(features: dict, name: str, path: str | Path) -> None:
     score / scale / orientation per keypoint."""
 
     def fail(what: str) -> None:
-        raise ValueError(f"Image {name!r} in {path}: {what}")
+        raise InputError(f"Image {name!r} in {path}: {what}")
 
     kpts = features["keypoints"]
     if kpts.dtype.kind != "f" or kpts.ndim != 2 or kpts.shape[1] != 2:
@@ -573,7 +574,7 @@ def check_descriptor_dim(features: dict, expected: int, name: str, path: str | P
     """Raise ValueError naming the image and file if its descriptors are not `expected`-D."""
     dim = features["descriptors"].shape[0]
     if dim != expected:
-        raise ValueError(
+        raise InputError(
             f"Descriptors of {name!r} in {path} are {dim}-D, the matcher expects {expected}-D"
         )
 
@@ -590,7 +591,7 @@ def find_pair(fd: h5py.File, name0: str, name1: str) -> tuple[str, bool]:
         ):
             if key in fd and isinstance(fd[key], h5py.Group) and "matches0" in fd[key]:
                 return key, reverse
-    raise KeyError(f"Pair ({name0!r}, {name1!r}) is not in the matches file {fd.filename}")
+    raise UnknownNameError(f"Pair ({name0!r}, {name1!r}) is not in the matches file {fd.filename}")
 
 
 def has_pair(fd: h5py.File, name0: str, name1: str) -> bool:
@@ -660,25 +661,25 @@ def validate_matches(
     """Raise ValueError (`where`: the pair and file) unless matches0 is N0 integers in
     [-1, N1) and matching_scores0 N0 finite numbers."""
     if matches0.ndim != 1 or matches0.dtype.kind not in "iu":
-        raise ValueError(
+        raise InputError(
             f"{where}: matches0 must be a 1-D integer array, got {matches0.shape} {matches0.dtype}"
         )
     if scores0 is None:
-        raise ValueError(f"{where}: no 'matching_scores0' dataset")
+        raise InputError(f"{where}: no 'matching_scores0' dataset")
     if scores0.shape != matches0.shape or scores0.dtype.kind not in "iuf":
-        raise ValueError(
+        raise InputError(
             f"{where}: matching_scores0 is {scores0.shape} {scores0.dtype} "
             f"for {matches0.shape} matches0"
         )
     if not np.isfinite(scores0).all():
-        raise ValueError(f"{where}: matching_scores0 holds NaN or infinite values")
+        raise InputError(f"{where}: matching_scores0 holds NaN or infinite values")
     if len(matches0) and matches0.min() < -1:
-        raise ValueError(f"{where}: matches0 holds {matches0.min()}, below -1 (unmatched)")
+        raise InputError(f"{where}: matches0 holds {matches0.min()}, below -1 (unmatched)")
     if num_keypoints is not None:
         n0, n1 = num_keypoints
         if len(matches0) != n0:
-            raise ValueError(f"{where}: matches0 has {len(matches0)} entries for {n0} keypoints")
+            raise InputError(f"{where}: matches0 has {len(matches0)} entries for {n0} keypoints")
         if len(matches0) and matches0.max() >= n1:
-            raise ValueError(
+            raise InputError(
                 f"{where}: matches0 points to keypoint {matches0.max()} of an image with {n1}"
             )

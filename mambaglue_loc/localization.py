@@ -26,7 +26,9 @@ from typing import Any
 import numpy as np
 import pycolmap
 
+from . import cli as cli_frame
 from . import distributed
+from .errors import InputError, MissingInputError, UnknownNameError
 from .io import (
     atomic_output,
     open_h5,
@@ -57,11 +59,13 @@ def _resolve_conf(conf: str | dict[str, Any] | None) -> dict[str, Any]:
         conf = "default"
     if isinstance(conf, str):
         if conf not in confs:
-            raise KeyError(f"Unknown localization preset {conf!r}; presets: {sorted(confs)}")
+            raise UnknownNameError(
+                f"Unknown localization preset {conf!r}; presets: {sorted(confs)}"
+            )
         return dict(confs[conf])
     unknown = set(conf) - set(confs["default"])
     if unknown:
-        raise KeyError(f"Unknown localization options {sorted(unknown)}")
+        raise UnknownNameError(f"Unknown localization options {sorted(unknown)}")
     return {**confs["default"], **conf}
 
 
@@ -132,7 +136,7 @@ class QueryLocalizer:
             db_name = self.reconstruction.images[db_id].name
             matches, _ = read_matches(self.matches, qname, db_name, fd=self.matches_fd)
             if len(matches) and matches[:, 1].max() >= len(point3D_ids):
-                raise ValueError(
+                raise InputError(
                     f"Matches of ({qname}, {db_name}) in {self.matches} index keypoint "
                     f"{matches[:, 1].max()} but the model's image has {len(point3D_ids)}: "
                     "were the model and the matches made from the same features?"
@@ -154,7 +158,7 @@ class QueryLocalizer:
         keypoints = read_keypoints(self.features, qname).astype(np.float64) + COLMAP_SHIFT
         kp_idxs, point_ids = self.correspondences(qname, db_ids)
         if len(kp_idxs) and kp_idxs.max() >= len(keypoints):
-            raise ValueError(
+            raise InputError(
                 f"Matches of query {qname} in {self.matches} index keypoint {kp_idxs.max()} "
                 f"but {self.features} has {len(keypoints)} keypoints for it."
             )
@@ -217,7 +221,7 @@ def _read_queries(queries: Path | Iterable[Path]) -> list[tuple[str, pycolmap.Ca
     out = [q for path in paths for q in parse_queries_with_intrinsics(path)]
     names = [name for name, _ in out]
     if len(set(names)) != len(names):
-        raise ValueError(f"Duplicate query names in {paths}")
+        raise InputError(f"Duplicate query names in {paths}")
     return out
 
 
@@ -253,21 +257,21 @@ def main(
     conf = _resolve_conf(conf)
     for path in (features, matches, retrieval):
         if not Path(path).exists():
-            raise FileNotFoundError(f"Localization input not found: {path}")
+            raise MissingInputError(f"Localization input not found: {path}")
     if isinstance(reference_sfm, pycolmap.Reconstruction):
         reconstruction = reference_sfm
     else:
         if not Path(reference_sfm).exists():
-            raise FileNotFoundError(f"SfM model not found: {reference_sfm}")
+            raise MissingInputError(f"SfM model not found: {reference_sfm}")
         reconstruction = pycolmap.Reconstruction(reference_sfm)
     if reconstruction.num_points3D() == 0:
-        raise ValueError(f"SfM model {reference_sfm} has no 3D points: triangulate it first.")
+        raise InputError(f"SfM model {reference_sfm} has no 3D points: triangulate it first.")
     db_name_to_id = {image.name: image_id for image_id, image in reconstruction.images.items()}
     query_list = _read_queries(queries)
     retrieved = parse_retrieval(retrieval)
     out_names = [name.split("/")[-1] if basenames else name for name, _ in query_list]
     if len(set(out_names)) != len(out_names):
-        raise ValueError("Query basenames are not unique; pass basenames=False.")
+        raise InputError("Query basenames are not unique; pass basenames=False.")
 
     jobs, tasks, lines, logs = [], [], [], {}
     for (qname, camera), out_name in zip(query_list, out_names, strict=True):
@@ -340,17 +344,17 @@ def read_logs(results: Path) -> dict[str, Any]:
     """The per-query log written next to a results file."""
     path = Path(results).with_name(Path(results).name + "_logs.json")
     if not path.exists():
-        raise FileNotFoundError(f"Localization log not found: {path}")
+        raise MissingInputError(f"Localization log not found: {path}")
     return json.loads(path.read_text())
 
 
 def _parse_args(argv: list[str] | None = None) -> argparse.Namespace:
-    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--reference_sfm", type=Path, required=True)
-    parser.add_argument("--queries", type=Path, nargs="+", required=True)
-    parser.add_argument("--retrieval", type=Path, required=True)
-    parser.add_argument("--features", type=Path, required=True)
-    parser.add_argument("--matches", type=Path, required=True)
+    parser = cli_frame.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--reference_sfm", type=cli_frame.folder, required=True)
+    parser.add_argument("--queries", type=cli_frame.file, nargs="+", required=True)
+    parser.add_argument("--retrieval", type=cli_frame.file, required=True)
+    parser.add_argument("--features", type=cli_frame.file, required=True)
+    parser.add_argument("--matches", type=cli_frame.file, required=True)
     parser.add_argument("--results", type=Path, required=True)
     parser.add_argument("--conf", default="default", choices=sorted(confs))
     parser.add_argument("--ransac_thresh", type=float)
@@ -359,13 +363,12 @@ def _parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     return parser.parse_args(argv)
 
 
-if __name__ == "__main__":
-    logging.basicConfig(level=logging.INFO, format="[%(asctime)s %(levelname)s] %(message)s")
-    args = _parse_args()
+def cli(argv: list[str] | None = None) -> Path:
+    args = _parse_args(argv)
     conf = dict(confs[args.conf])
     if args.ransac_thresh is not None:
         conf["ransac_thresh"] = args.ransac_thresh
-    main(
+    return main(
         args.reference_sfm,
         args.queries,
         args.retrieval,
@@ -376,3 +379,7 @@ if __name__ == "__main__":
         basenames=not args.full_names,
         overwrite=args.overwrite,
     )
+
+
+if __name__ == "__main__":
+    cli_frame.run(cli)

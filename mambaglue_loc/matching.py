@@ -7,7 +7,6 @@ looked up in the registry of `mambaglue_loc.matchers` and imported only then.
 
 from __future__ import annotations
 
-import argparse
 import collections
 import functools
 import hashlib
@@ -19,7 +18,8 @@ from pathlib import Path
 
 import numpy as np
 
-from . import distributed, io, memory
+from . import cli, distributed, io, memory
+from .errors import InputError, UnknownNameError
 from .matchers import get_matcher
 from .presets import load_presets, resolve
 
@@ -192,7 +192,7 @@ def match_features(
     features_ref = Path(features_ref) if features_ref is not None else features
     if matches is None:
         if export_dir is None:
-            raise ValueError("Give export_dir or matches to match_features")
+            raise InputError("Give export_dir or matches to match_features")
         matches = _default_matches_path(Path(export_dir), features, conf, pairs)
     matches = Path(matches)
 
@@ -207,7 +207,7 @@ def match_features(
         for index, source in enumerate(sources):
             missing = sorted({pair[index] for pair in pair_list} - source.names)
             if missing:
-                raise KeyError(
+                raise UnknownNameError(
                     f"{len(missing)} image(s) of the pairs are not in the features file "
                     f"{source.path}: {', '.join(missing[:5])}"
                     + (" ..." if len(missing) > 5 else "")
@@ -331,7 +331,7 @@ def _check_pair(feats0: dict, feats1: dict, name0: str, name1: str, dim: int | N
     either image has none (nothing to match), else None."""
     d0, d1 = feats0["descriptors"].shape[0], feats1["descriptors"].shape[0]
     if d0 != d1 or (dim is not None and d0 != dim):
-        raise ValueError(
+        raise InputError(
             f"Descriptor sizes of pair ({name0}, {name1}) are {d0} and {d1}"
             + (f", the matcher expects {dim}" if dim is not None else ", they must agree")
         )
@@ -372,12 +372,12 @@ def _checked_result(pred: dict, name0: str, name1: str, feats0: dict, feats1: di
 
 
 def main(argv: list[str] | None = None) -> Path:
-    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--pairs", type=Path, required=True)
-    parser.add_argument("--features", type=Path, required=True)
+    parser = cli.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--pairs", type=cli.file, required=True)
+    parser.add_argument("--features", type=cli.file, required=True)
     parser.add_argument("--export_dir", type=Path)
     parser.add_argument("--matches", type=Path)
-    parser.add_argument("--features_ref", type=Path)
+    parser.add_argument("--features_ref", type=cli.file)
     parser.add_argument("--conf", default="nn-ratio", choices=sorted(confs))
     parser.add_argument("--overwrite", action="store_true")
     args = parser.parse_args(argv)
@@ -393,5 +393,4 @@ def main(argv: list[str] | None = None) -> Path:
 
 
 if __name__ == "__main__":
-    logging.basicConfig(level=logging.INFO, format="%(asctime)s %(levelname)s %(message)s")
-    main()
+    cli.run(main)

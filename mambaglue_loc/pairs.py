@@ -13,7 +13,6 @@ Four ways, each a function returning the pairs path and a CLI subcommand:
 
 from __future__ import annotations
 
-import argparse
 import itertools
 import logging
 from collections.abc import Sequence
@@ -22,7 +21,8 @@ from pathlib import Path
 import numpy as np
 from tqdm import tqdm
 
-from . import io
+from . import cli, io
+from .errors import InputError, MissingInputError
 
 logger = logging.getLogger(__name__)
 
@@ -36,7 +36,7 @@ def _read_names(names: NameSource) -> list[str] | None:
     if isinstance(names, (str, Path)):
         path = Path(names)
         if not path.exists():
-            raise FileNotFoundError(f"Image list not found: {path}")
+            raise MissingInputError(f"Image list not found: {path}")
         return [line.split()[0] for line in path.read_text().splitlines() if line.strip()]
     return list(names)
 
@@ -54,7 +54,7 @@ def _names_of(
     if out is None and features is not None:
         out = io.list_images(features)
     if out is None:
-        raise ValueError("Give a list of image names, a model, or a features file")
+        raise InputError("Give a list of image names, a model, or a features file")
     if prefix is not None:
         prefixes = (prefix,) if isinstance(prefix, str) else tuple(prefix)
         out = [n for n in out if n.startswith(prefixes)]
@@ -104,7 +104,7 @@ def pairs_from_poses(
     images = [im for im in io.read_model(model).images.values() if im.has_pose]
     images.sort(key=lambda im: im.name)
     if not images:
-        raise ValueError(f"The model {model} has no posed images")
+        raise InputError(f"The model {model} has no posed images")
     centres = np.stack([im.projection_center() for im in images])
     axes = np.stack([im.viewing_direction() for im in images])
     dist = np.linalg.norm(centres[:, None] - centres[None], axis=-1)
@@ -120,7 +120,7 @@ def pairs_from_covisibility(model: str | Path, output: str | Path, num_matched: 
     """For each image, the images that observe most of its 3D points (hloc's covisibility)."""
     rec = io.read_model(model)
     if rec.num_points3D() == 0:
-        raise ValueError(f"The model {model} has no 3D points, covisibility needs them")
+        raise InputError(f"The model {model} has no 3D points, covisibility needs them")
     viewers = {
         pid: {el.image_id for el in point.track.elements} for pid, point in rec.points3D.items()
     }
@@ -151,7 +151,7 @@ def kmeans(x: np.ndarray, k: int, seed: int = 0, iterations: int = 20) -> np.nda
 
     x = np.ascontiguousarray(x, np.float32)
     if len(x) < k:
-        raise ValueError(f"{len(x)} training descriptors are too few for {k} VLAD words")
+        raise InputError(f"{len(x)} training descriptors are too few for {k} VLAD words")
     cv2.setRNGSeed(seed)
     criteria = (cv2.TERM_CRITERIA_MAX_ITER, iterations, 0.0)
     _, _, centres = cv2.kmeans(x, k, None, criteria, 1, cv2.KMEANS_PP_CENTERS)
@@ -245,9 +245,9 @@ def pairs_from_retrieval(
     if db_features == Path(features) and db_list is None:  # an explicit list is taken as given
         db = [n for n in db if n not in query_set]
     if not queries:
-        raise ValueError(f"No query images found in {features} (prefix {query_prefix!r})")
+        raise InputError(f"No query images found in {features} (prefix {query_prefix!r})")
     if not db:
-        raise ValueError(f"No database images found in {db_features} (prefix {db_prefix!r})")
+        raise InputError(f"No database images found in {db_features} (prefix {db_prefix!r})")
     centres = fit_vocabulary(db_features, db, num_words, max_descriptors, seed)
     sim = (
         global_descriptors(features, queries, centres)
@@ -260,33 +260,33 @@ def pairs_from_retrieval(
 
 
 def main(argv: list[str] | None = None) -> Path:
-    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser = cli.ArgumentParser(description=__doc__.splitlines()[0])
     sub = parser.add_subparsers(dest="method", required=True)
     p = sub.add_parser("exhaustive", help="all pairs of a list, or list x references")
     p.add_argument("--output", type=Path, required=True)
-    p.add_argument("--image_list", type=Path)
-    p.add_argument("--features", type=Path)
-    p.add_argument("--ref_list", type=Path)
-    p.add_argument("--ref_features", type=Path)
+    p.add_argument("--image_list", type=cli.file)
+    p.add_argument("--features", type=cli.file)
+    p.add_argument("--ref_list", type=cli.file)
+    p.add_argument("--ref_features", type=cli.file)
     p = sub.add_parser("poses", help="nearest images of a reference model")
-    p.add_argument("--model", type=Path, required=True)
+    p.add_argument("--model", type=cli.folder, required=True)
     p.add_argument("--output", type=Path, required=True)
     p.add_argument("--num_matched", type=int, required=True)
     p.add_argument("--rotation_threshold", type=float, default=30.0)
     p = sub.add_parser("covisibility", help="images sharing most 3D points in a model")
-    p.add_argument("--model", type=Path, required=True)
+    p.add_argument("--model", type=cli.folder, required=True)
     p.add_argument("--output", type=Path, required=True)
     p.add_argument("--num_matched", type=int, required=True)
     p = sub.add_parser("retrieval", help="VLAD retrieval of database images for queries")
-    p.add_argument("--features", type=Path, required=True)
+    p.add_argument("--features", type=cli.file, required=True)
     p.add_argument("--output", type=Path, required=True)
     p.add_argument("--num_matched", type=int, required=True)
     p.add_argument("--query_prefix", nargs="+")
-    p.add_argument("--query_list", type=Path)
+    p.add_argument("--query_list", type=cli.file)
     p.add_argument("--db_prefix", nargs="+")
-    p.add_argument("--db_list", type=Path)
-    p.add_argument("--db_model", type=Path)
-    p.add_argument("--db_features", type=Path)
+    p.add_argument("--db_list", type=cli.file)
+    p.add_argument("--db_model", type=cli.folder)
+    p.add_argument("--db_features", type=cli.file)
     p.add_argument("--num_words", type=int, default=64)
     p.add_argument("--seed", type=int, default=0)
     args = parser.parse_args(argv)
@@ -318,5 +318,4 @@ def main(argv: list[str] | None = None) -> Path:
 
 
 if __name__ == "__main__":
-    logging.basicConfig(level=logging.INFO, format="%(asctime)s %(levelname)s %(message)s")
-    main()
+    cli.run(main)

@@ -12,6 +12,8 @@ from pathlib import Path
 
 import yaml
 
+from .errors import InputError
+
 CONFIG_DIR = Path(__file__).resolve().parent / "configs"
 
 
@@ -19,7 +21,7 @@ def list_presets(kind: str) -> list[str]:
     """Names of the presets of a kind (a folder of configs/), sorted."""
     folder = CONFIG_DIR / kind
     if not folder.is_dir():
-        raise ValueError(f"No preset kind {kind!r}: {folder} does not exist")
+        raise InputError(f"No preset kind {kind!r}: {folder} does not exist")
     return sorted(p.stem for p in folder.glob("*.yaml"))
 
 
@@ -27,13 +29,13 @@ def load_preset(kind: str, name: str) -> dict:
     """The preset `name` of `kind` (e.g. `load_preset("matchers", "nn-ratio")`) as a dict."""
     path = CONFIG_DIR / kind / f"{name}.yaml"
     if not path.exists():
-        raise ValueError(
+        raise InputError(
             f"Unknown {kind} preset {name!r}; known: {', '.join(list_presets(kind)) or 'none'}"
         )
     with open(path) as f:
         conf = yaml.safe_load(f) or {}
     if not isinstance(conf, dict):
-        raise ValueError(f"Preset file {path} does not hold a mapping")
+        raise InputError(f"Preset file {path} does not hold a mapping")
     return conf
 
 

@@ -26,6 +26,8 @@ import numpy as np
 import pycolmap
 from tqdm import tqdm
 
+from . import cli as cli_frame
+from .errors import InputError, MissingInputError, UnknownNameError
 from .io import (
     atomic_dir,
     open_h5,
@@ -56,11 +58,13 @@ def _resolve_conf(conf: str | dict[str, Any] | None) -> dict[str, Any]:
         return dict(default_conf)
     if isinstance(conf, str):
         if conf not in confs:
-            raise KeyError(f"Unknown triangulation preset {conf!r}; presets: {sorted(confs)}")
+            raise UnknownNameError(
+                f"Unknown triangulation preset {conf!r}; presets: {sorted(confs)}"
+            )
         return dict(confs[conf])
     unknown = set(conf) - set(default_conf)
     if unknown:
-        raise KeyError(f"Unknown triangulation options {sorted(unknown)}")
+        raise UnknownNameError(f"Unknown triangulation options {sorted(unknown)}")
     return {**default_conf, **conf}
 
 
@@ -87,7 +91,7 @@ def create_db_from_model(reference: pycolmap.Reconstruction, database_path: Path
 def image_ids_from_database(database_path: Path) -> dict[str, int]:
     """Image name -> id of an existing database."""
     if not database_path.exists():
-        raise FileNotFoundError(f"COLMAP database not found: {database_path}")
+        raise MissingInputError(f"COLMAP database not found: {database_path}")
     with pycolmap.Database.open(database_path) as db:
         return {image.name: image.image_id for image in db.read_all_images()}
 
@@ -108,7 +112,7 @@ def import_features(
             counts[name] = len(keypoints)
             if db.exists_keypoints(image_id):
                 if not overwrite:
-                    raise ValueError(
+                    raise InputError(
                         f"Image {name!r} already has keypoints in {database_path}; "
                         "pass overwrite=True to replace them."
                     )
@@ -125,7 +129,9 @@ def _unique_pairs(
     pairs = list(pairs)
     for name in (name for pair in pairs for name in pair):
         if name not in image_ids:
-            raise KeyError(f"Image {name!r} of pairs file {pairs_path} is not in the database.")
+            raise UnknownNameError(
+                f"Image {name!r} of pairs file {pairs_path} is not in the database."
+            )
     return dedupe_pairs(pairs)
 
 
@@ -207,7 +213,7 @@ def import_matches(
             )
             if db.exists_matches(id0, id1):
                 if not overwrite:
-                    raise ValueError(
+                    raise InputError(
                         f"Pair ({name0}, {name1}) already has matches in {database_path}; "
                         "pass overwrite=True to replace them."
                     )
@@ -331,13 +337,13 @@ def main(
         return sfm_dir
     for path in (reference_model, features, matches, pairs, image_dir):
         if not Path(path).exists():
-            raise FileNotFoundError(f"Triangulation input not found: {path}")
+            raise MissingInputError(f"Triangulation input not found: {path}")
     reference = read_model(reference_model, "reference model")
     if reference.num_images() == 0:
-        raise ValueError(f"Reference model {reference_model} has no images.")
+        raise InputError(f"Reference model {reference_model} has no images.")
     unposed = sorted(image.name for image in reference.images.values() if not image.has_pose)
     if unposed:
-        raise ValueError(
+        raise InputError(
             f"{len(unposed)} images of the reference model {reference_model} have no pose "
             f"(e.g. {unposed[0]!r}): triangulation needs known poses; use `reconstruct`, or "
             "remove them from the model"
@@ -407,14 +413,14 @@ def reconstruct(
         logger.info("Skipping reconstruction: model %s exists.", sfm_dir)
         return sfm_dir
     if not image_dir.is_dir():
-        raise FileNotFoundError(f"Image folder not found: {image_dir}")
+        raise MissingInputError(f"Image folder not found: {image_dir}")
     if image_list is None:
         image_list = sorted({name for pair in parse_pairs(pairs) for name in pair})
     if not image_list:
-        raise ValueError(f"No images to reconstruct (pairs file {pairs} is empty).")
+        raise InputError(f"No images to reconstruct (pairs file {pairs} is empty).")
 
     if not hasattr(pycolmap.CameraMode, camera_mode):
-        raise ValueError(
+        raise InputError(
             f"Unknown camera mode {camera_mode!r}: AUTO, SINGLE, PER_FOLDER, PER_IMAGE"
         )
     options = _mapper_options(mapper_options, known_poses=False)
@@ -459,7 +465,7 @@ def _map_from_scratch(
     image_ids = image_ids_from_database(database)
     missing = sorted(set(image_list) - set(image_ids))
     if missing:
-        raise FileNotFoundError(f"Images not found or unreadable in {image_dir}: {missing[:5]}")
+        raise MissingInputError(f"Images not found or unreadable in {image_dir}: {missing[:5]}")
     counts = import_features(image_ids, database, Path(features))
     import_matches(
         image_ids,
@@ -523,7 +529,7 @@ def import_into_database(
     names = sorted({name for pair in parse_pairs(pairs) for name in pair})
     missing = [name for name in names if name not in image_ids]
     if missing:
-        raise KeyError(f"Images of {pairs} not in database {database_path}: {missing[:5]}")
+        raise UnknownNameError(f"Images of {pairs} not in database {database_path}: {missing[:5]}")
     used = {name: image_ids[name] for name in names}
     counts = import_features(used, database_path, Path(features), overwrite=overwrite)
     import_matches(
@@ -541,27 +547,27 @@ def import_into_database(
 
 
 def _parse_args(argv: list[str] | None = None) -> argparse.Namespace:
-    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser = cli_frame.ArgumentParser(description=__doc__.splitlines()[0])
     sub = parser.add_subparsers(dest="command", required=True)
     common = argparse.ArgumentParser(add_help=False)
-    common.add_argument("--pairs", type=Path, required=True)
-    common.add_argument("--features", type=Path, required=True)
-    common.add_argument("--matches", type=Path, required=True)
+    common.add_argument("--pairs", type=cli_frame.file, required=True)
+    common.add_argument("--features", type=cli_frame.file, required=True)
+    common.add_argument("--matches", type=cli_frame.file, required=True)
     common.add_argument("--overwrite", action="store_true")
 
     tri = sub.add_parser("triangulate", parents=[common], help="known poses -> 3D points")
     tri.add_argument("--sfm_dir", type=Path, required=True)
-    tri.add_argument("--reference_model", type=Path, required=True)
-    tri.add_argument("--image_dir", type=Path, required=True)
+    tri.add_argument("--reference_model", type=cli_frame.folder, required=True)
+    tri.add_argument("--image_dir", type=cli_frame.folder, required=True)
     tri.add_argument("--conf", default="poses", choices=sorted(confs))
 
     sfm = sub.add_parser("reconstruct", parents=[common], help="full SfM from scratch")
     sfm.add_argument("--sfm_dir", type=Path, required=True)
-    sfm.add_argument("--image_dir", type=Path, required=True)
+    sfm.add_argument("--image_dir", type=cli_frame.folder, required=True)
     sfm.add_argument("--camera_mode", default="AUTO")
 
     imp = sub.add_parser("import", parents=[common], help="into an existing COLMAP database")
-    imp.add_argument("--database", type=Path, required=True)
+    imp.add_argument("--database", type=cli_frame.file, required=True)
     imp.add_argument("--skip_verification", action="store_true")
     return parser.parse_args(argv)
 
@@ -601,7 +607,4 @@ def cli(argv: list[str] | None = None) -> None:
 
 
 if __name__ == "__main__":
-    logging.basicConfig(
-        level=logging.INFO, format="[%(asctime)s %(name)s %(levelname)s] %(message)s"
-    )
-    cli()
+    cli_frame.run(cli, log_format="[%(asctime)s %(name)s %(levelname)s] %(message)s")

@@ -6,7 +6,6 @@ matplotlib `Figure`s rendered without pyplot, so no display or backend choice is
 
 from __future__ import annotations
 
-import argparse
 import logging
 from pathlib import Path
 
@@ -15,6 +14,8 @@ import numpy as np
 import pycolmap
 from matplotlib.figure import Figure
 
+from . import cli
+from .errors import InputError, MissingInputError, UnknownNameError
 from .io import atomic_output, read_keypoints, read_matches
 from .localization import read_logs
 
@@ -26,7 +27,7 @@ def read_image(image_dir: Path, name: str) -> np.ndarray:
     path = Path(image_dir) / name
     image = cv2.imread(str(path), cv2.IMREAD_COLOR)
     if image is None:
-        raise FileNotFoundError(f"Cannot read image {path}")
+        raise MissingInputError(f"Cannot read image {path}")
     return cv2.cvtColor(image, cv2.COLOR_BGR2RGB)
 
 
@@ -135,10 +136,10 @@ def query_inliers_figure(
         reconstruction = pycolmap.Reconstruction(reconstruction)
     logs = read_logs(results)["queries"]
     if query not in logs:
-        raise KeyError(f"Query {query!r} is not in the log of {results}")
+        raise UnknownNameError(f"Query {query!r} is not in the log of {results}")
     log = logs[query]
     if not log.get("point3D_ids"):
-        raise ValueError(f"Query {query!r} has no 2D-3D correspondence to draw ({results})")
+        raise InputError(f"Query {query!r} has no 2D-3D correspondence to draw ({results})")
     inliers = np.array(log["inliers"] or [False] * len(log["point3D_ids"]), bool)
     kp_idxs, point_ids = np.array(log["keypoint_indices"]), np.array(log["point3D_ids"])
     db_ids = [reconstruction.find_image_with_name(name).image_id for name in log["db"]]
@@ -209,32 +210,36 @@ def export_ply(reconstruction: Path | pycolmap.Reconstruction, output: Path) -> 
     return output
 
 
-if __name__ == "__main__":
-    logging.basicConfig(level=logging.INFO, format="[%(asctime)s %(levelname)s] %(message)s")
-    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+def main(argv: list[str] | None = None) -> Path:
+    parser = cli.ArgumentParser(description=__doc__.splitlines()[0])
     sub = parser.add_subparsers(dest="command", required=True)
     pair = sub.add_parser("pair", help="PNG of the matches of a pair")
-    pair.add_argument("--image_dir", type=Path, required=True)
-    pair.add_argument("--features", type=Path, required=True)
-    pair.add_argument("--matches", type=Path, required=True)
+    pair.add_argument("--image_dir", type=cli.folder, required=True)
+    pair.add_argument("--features", type=cli.file, required=True)
+    pair.add_argument("--matches", type=cli.file, required=True)
     pair.add_argument("--names", nargs=2, required=True)
     pair.add_argument("--output", type=Path, required=True)
     query = sub.add_parser("query", help="PNG of a query's PnP inliers")
-    query.add_argument("--image_dir", type=Path, required=True)
-    query.add_argument("--features", type=Path, required=True)
-    query.add_argument("--results", type=Path, required=True)
-    query.add_argument("--sfm", type=Path, required=True)
+    query.add_argument("--image_dir", type=cli.folder, required=True)
+    query.add_argument("--features", type=cli.file, required=True)
+    query.add_argument("--results", type=cli.file, required=True)
+    query.add_argument("--sfm", type=cli.folder, required=True)
     query.add_argument("--query", required=True)
     query.add_argument("--output", type=Path, required=True)
     ply = sub.add_parser("ply", help="PLY of the 3D points of a model")
-    ply.add_argument("--sfm", type=Path, required=True)
+    ply.add_argument("--sfm", type=cli.folder, required=True)
     ply.add_argument("--output", type=Path, required=True)
-    args = parser.parse_args()
+    args = parser.parse_args(argv)
     if args.command == "pair":
-        save_pair_matches(args.image_dir, args.features, args.matches, *args.names, args.output)
-    elif args.command == "query":
-        save_query_inliers(
+        return save_pair_matches(
+            args.image_dir, args.features, args.matches, *args.names, args.output
+        )
+    if args.command == "query":
+        return save_query_inliers(
             args.image_dir, args.features, args.results, args.sfm, args.query, args.output
         )
-    else:
-        export_ply(args.sfm, args.output)
+    return export_ply(args.sfm, args.output)
+
+
+if __name__ == "__main__":
+    cli.run(main)
