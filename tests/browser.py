@@ -16,12 +16,14 @@ import pytest
 CHROMIUM = shutil.which("chromium") or "/usr/bin/chromium"
 
 
-def open_offline(page_path: Path, screenshot: Path) -> dict:
+def open_offline(page_path: Path, screenshot: Path, evaluate: dict[str, str] | None = None) -> dict:
     """Load `page_path` with the network off; console errors, requests, images, screenshots.
 
     Returns `errors` (console errors and uncaught exceptions), `requests` (every URL the page
-    asked for), `images` ([complete, naturalWidth] of each <img>) and `canvas` (the #view
-    canvas as an RGB array, from a screenshot of it: what the browser really drew).
+    asked for), `images` ([complete, naturalWidth] of each <img>), `canvas` (the #view
+    canvas as an RGB array, from a screenshot of it: what the browser really drew), and under
+    each key of `evaluate` what its JavaScript expression gave in the loaded page (the DOM as
+    the browser built it).
     """
     if not Path(CHROMIUM).exists():
         if os.environ.get("CI"):
@@ -44,12 +46,13 @@ def open_offline(page_path: Path, screenshot: Path) -> dict:
             images = page.evaluate(
                 "Array.from(document.images).map(i => [i.complete, i.naturalWidth])"
             )
+            found = {key: page.evaluate(js) for key, js in (evaluate or {}).items()}
             page.screenshot(path=str(screenshot), full_page=True)
             canvas_png = page.locator("#view").screenshot()
         finally:
             browser.close()
     canvas = cv2.imdecode(np.frombuffer(canvas_png, np.uint8), cv2.IMREAD_COLOR)[..., ::-1]
-    return {"errors": errors, "requests": requests, "images": images, "canvas": canvas}
+    return {"errors": errors, "requests": requests, "images": images, "canvas": canvas, **found}
 
 
 def colour_fraction(image: np.ndarray, rgb: tuple[int, int, int], tolerance: int = 60) -> float:
