@@ -11,9 +11,6 @@ already holds, so a rerun after an interruption redoes only what is missing.
 
 from __future__ import annotations
 
-import argparse
-import contextlib
-import json
 import logging
 import time
 from pathlib import Path
@@ -22,6 +19,7 @@ from typing import Any
 import pycolmap
 
 from mambaglue_loc import (
+    cli,
     distributed,
     evaluation,
     localization,
@@ -29,18 +27,19 @@ from mambaglue_loc import (
     triangulation,
     visualization,
 )
+from mambaglue_loc.errors import InputError, MissingInputError
 from mambaglue_loc.extraction import confs as extractor_confs
 from mambaglue_loc.extraction import extract_features
 from mambaglue_loc.io import (
     parse_pairs,
     parse_queries_with_intrinsics,
     read_model,
-    write_text_atomic,
 )
 from mambaglue_loc.lock import locked
 from mambaglue_loc.matching import confs as matcher_confs
 from mambaglue_loc.matching import match_features
 from mambaglue_loc.presets import load_preset, merge
+from pipelines.timings import record_timings, timed
 
 logger = logging.getLogger("pipelines.aachen")
 
@@ -51,32 +50,16 @@ QUERY_LISTS = (
 GROUND_TRUTH = "ground_truth/query_poses.txt"
 
 
-@contextlib.contextmanager
-def timed(step: str, timings: dict[str, float]):
-    """Log the start and duration of a step and record it in `timings`."""
-    logger.info("== %s", step)
-    start = time.perf_counter()
-    yield
-    timings[step] = time.perf_counter() - start
-    logger.info("== %s done in %.1f s", step, timings[step])
-
-
-def record_timings(path: Path, pipeline: str, run: str, timings: dict[str, float]) -> Path:
-    """Append one run's step timings to `path` (the last 20 runs are kept), for the report."""
-    runs = json.loads(path.read_text())["runs"] if path.exists() else []
-    finished = time.strftime("%Y-%m-%d %H:%M:%S")
-    runs.append({"pipeline": pipeline, "run": run, "finished": finished, "steps": timings})
-    return write_text_atomic(path, json.dumps({"runs": runs[-20:]}, indent=1))
-
-
 def find_reference_model(dataset: Path) -> Path:
     """`3D-models/` itself or its only subfolder holding a COLMAP model (e.g. aachen_v_1_1)."""
+    if not Path(dataset).is_dir():
+        raise MissingInputError(f"Aachen dataset folder not found: {dataset}")
     root = dataset / "3D-models"
     candidates = [root, *sorted(p for p in root.glob("*") if p.is_dir())] if root.is_dir() else []
     for path in candidates:
         if any((path / f"images{ext}").exists() for ext in (".bin", ".txt")):
             return path
-    raise FileNotFoundError(
+    raise MissingInputError(
         f"No COLMAP model (images.bin or images.txt) in {root} or its subfolders; "
         "an NVM model must first be converted, e.g. with COLMAP's model_converter."
     )
@@ -88,6 +71,8 @@ def run(
     """Run the whole flow (`_run`: its options and what it returns) holding the lock of the
     outputs folder: a second run on the same folder stops at once, naming the running one."""
     conf = merge(load_preset("pipelines", "aachen"), options.get("conf"))
+    if dataset is not None:
+        find_reference_model(Path(dataset))  # a wrong folder fails before any output
     outputs = Path(outputs if outputs is not None else conf["outputs"])
     outputs.mkdir(parents=True, exist_ok=True)
     with locked(outputs):
@@ -120,9 +105,9 @@ def _run(
     overrides.update({"ray": ray, "workers": workers})
     conf.update({k: v for k, v in overrides.items() if v is not None})
     if matcher not in matcher_confs:
-        raise ValueError(f"Unknown matcher {matcher!r}; presets: {sorted(matcher_confs)}")
+        raise InputError(f"Unknown matcher {matcher!r}; presets: {sorted(matcher_confs)}")
     if conf["extractor"] not in extractor_confs:
-        raise ValueError(f"Unknown extractor {conf['extractor']!r}: {sorted(extractor_confs)}")
+        raise InputError(f"Unknown extractor {conf['extractor']!r}: {sorted(extractor_confs)}")
     outputs = Path(outputs if outputs is not None else conf["outputs"])
     outputs.mkdir(parents=True, exist_ok=True)
     timings: dict[str, float] = {}
@@ -162,7 +147,7 @@ def _run_steps(
     reference = find_reference_model(dataset)
     query_lists = [dataset / q for q in QUERY_LISTS if (dataset / q).exists()]
     if not query_lists:
-        raise FileNotFoundError(f"No query list in {dataset / 'queries'}: {QUERY_LISTS}")
+        raise MissingInputError(f"No query list in {dataset / 'queries'}: {QUERY_LISTS}")
     query_names = [name for q in query_lists for name, _ in parse_queries_with_intrinsics(q)]
 
     tag = f"{conf['extractor']}+{matcher}"
@@ -327,9 +312,9 @@ def _visualize(
 
 def main(argv: list[str] | None = None) -> dict[str, Any]:
     defaults = load_preset("pipelines", "aachen")
-    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser = cli.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--matcher", default=defaults["matcher"], choices=sorted(matcher_confs))
-    parser.add_argument("--dataset", type=Path, help="Aachen folder; default: synthetic scene")
+    parser.add_argument("--dataset", type=cli.folder, help="Aachen folder; default: synthetic")
     parser.add_argument("--outputs", type=Path, default=Path(defaults["outputs"]))
     parser.add_argument(
         "--extractor", default=defaults["extractor"], choices=sorted(extractor_confs)
@@ -365,5 +350,4 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
 
 
 if __name__ == "__main__":
-    logging.basicConfig(level=logging.INFO, format="[%(asctime)s %(levelname)s] %(message)s")
-    main()
+    cli.run(main)

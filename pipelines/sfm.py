@@ -13,7 +13,6 @@ what its output already holds. Outputs: the COLMAP model `sfm_<run>/` and `summa
 
 from __future__ import annotations
 
-import argparse
 import json
 import logging
 import time
@@ -24,14 +23,15 @@ import numpy as np
 import pycolmap
 from PIL import Image
 
-from mambaglue_loc import evaluation, localization, pairs, triangulation
+from mambaglue_loc import cli, evaluation, localization, pairs, triangulation
+from mambaglue_loc.errors import InputError, MissingInputError
 from mambaglue_loc.extraction import IMAGE_EXTENSIONS, extract_features
 from mambaglue_loc.extraction import confs as extractor_confs
 from mambaglue_loc.io import parse_pairs, parse_queries_with_intrinsics, write_text_atomic
 from mambaglue_loc.matching import confs as matcher_confs
 from mambaglue_loc.matching import match_features
 from mambaglue_loc.presets import load_preset, merge
-from pipelines.aachen import record_timings, timed
+from pipelines.timings import record_timings, timed
 
 logger = logging.getLogger("pipelines.sfm")
 
@@ -48,7 +48,7 @@ def check_images(image_dir: Path, exclude: set[Path] = frozenset()) -> list[str]
     """
     image_dir = Path(image_dir)
     if not image_dir.is_dir():
-        raise FileNotFoundError(f"Image folder not found: {image_dir}")
+        raise MissingInputError(f"Image folder not found: {image_dir}")
     names, skipped = [], []
     for path in sorted(p for p in image_dir.rglob("*") if p.is_file()):
         if path.resolve() in exclude:
@@ -61,9 +61,9 @@ def check_images(image_dir: Path, exclude: set[Path] = frozenset()) -> list[str]
             with Image.open(path) as image:
                 image.load()  # decodes every byte: a truncated JPEG fails here
         except Exception as e:
-            raise ValueError(f"Cannot read image {path} (corrupt or truncated?): {e}") from e
+            raise InputError(f"Cannot read image {path} (corrupt or truncated?): {e}") from e
         if any(c.isspace() for c in name):
-            raise ValueError(f"Image names with whitespace cannot go in a pairs file: {path}")
+            raise InputError(f"Image names with whitespace cannot go in a pairs file: {path}")
         names.append(name)
     if skipped:
         logger.warning(
@@ -84,11 +84,11 @@ def resolve_queries(queries: Path) -> tuple[Path, list[str], Path | None]:
         names = [name for name, _ in parse_queries_with_intrinsics(queries)]
         missing = [n for n in names if not (queries.parent / n).is_file()]
         if missing:
-            raise FileNotFoundError(f"Queries of {queries} not in {queries.parent}: {missing[:5]}")
+            raise MissingInputError(f"Queries of {queries} not in {queries.parent}: {missing[:5]}")
         return queries.parent, names, queries
     names = check_images(queries)
     if not names:
-        raise ValueError(f"No query images in {queries}")
+        raise InputError(f"No query images in {queries}")
     return queries, names, None
 
 
@@ -112,7 +112,7 @@ def _check_image_list(path: Path, names: list[str]) -> None:
     before = path.read_text().split()
     if before != names:
         added, removed = sorted(set(names) - set(before)), sorted(set(before) - set(names))
-        raise ValueError(
+        raise InputError(
             f"The images differ from those of {path} (+{len(added)} {added[:3]}, "
             f"-{len(removed)} {removed[:3]}): use a new --outputs folder for a new set."
         )
@@ -145,7 +145,7 @@ def compare_to_ground_truth(
     truth = evaluation.read_poses(ground_truth)
     images = {im.name: im for im in model.images.values() if im.has_pose and im.name in truth}
     if len(images) < 3:
-        raise ValueError(f"Only {len(images)} registered images have a pose in {ground_truth}")
+        raise InputError(f"Only {len(images)} registered images have a pose in {ground_truth}")
     names = sorted(images)
     poses = {}
     for name in names:
@@ -209,11 +209,13 @@ def run(
     }
     conf.update({k: v for k, v in overrides.items() if v is not None})
     if conf["matcher"] not in matcher_confs:
-        raise ValueError(f"Unknown matcher {conf['matcher']!r}; presets: {sorted(matcher_confs)}")
+        raise InputError(f"Unknown matcher {conf['matcher']!r}; presets: {sorted(matcher_confs)}")
     if conf["extractor"] not in extractor_confs:
-        raise ValueError(f"Unknown extractor {conf['extractor']!r}: {sorted(extractor_confs)}")
+        raise InputError(f"Unknown extractor {conf['extractor']!r}: {sorted(extractor_confs)}")
     if conf["pairs"] not in PAIRS_MODES:
-        raise ValueError(f"Unknown pairs mode {conf['pairs']!r}: {PAIRS_MODES}")
+        raise InputError(f"Unknown pairs mode {conf['pairs']!r}: {PAIRS_MODES}")
+    if ground_truth is not None and not Path(ground_truth).is_file():
+        raise MissingInputError(f"Ground-truth poses not found: {ground_truth}")
     images = Path(images)
     outputs = Path(outputs if outputs is not None else conf["outputs"])
     timings: dict[str, float] = {}
@@ -226,7 +228,7 @@ def run(
         held_back = {(query_root / n).resolve() for n in query_names}
         names = check_images(images, exclude=held_back)
         if len(names) < 2:
-            raise ValueError(f"SfM needs at least 2 images; {images} has {len(names)}: {names}")
+            raise InputError(f"SfM needs at least 2 images; {images} has {len(names)}: {names}")
     outputs.mkdir(parents=True, exist_ok=True)
     _check_image_list(outputs / "images.txt", names)
 
@@ -408,6 +410,7 @@ def _report(
         query_dir=files.get("query_dir"),
         query_features=files.get("query_features"),
         errors=summary.get("errors"),
+        unregistered=summary["unregistered"],
         timings=timings,
         run=summary["run"],
         queries_per_group=conf["queries"],
@@ -417,22 +420,22 @@ def _report(
 
 def main(argv: list[str] | None = None) -> dict[str, Any]:
     defaults = load_preset("pipelines", "sfm")
-    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--images", type=Path, required=True, help="folder of photos")
+    parser = cli.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--images", type=cli.folder, required=True, help="folder of photos")
     parser.add_argument("--outputs", type=Path, default=Path(defaults["outputs"]))
     parser.add_argument("--matcher", default=defaults["matcher"], choices=sorted(matcher_confs))
     parser.add_argument("--pairs", default=defaults["pairs"], choices=PAIRS_MODES)
     parser.add_argument("--num_matched", type=int, default=defaults["num_matched"])
-    parser.add_argument("--queries", type=Path, help="folder of photos, or a query list")
+    parser.add_argument("--queries", type=cli.file_or_folder, help="folder of photos, or a list")
     parser.add_argument("--seed", type=int, default=defaults["seed"])
     parser.add_argument("--threads", type=int, default=defaults["threads"])
     parser.add_argument("--camera_mode", default=defaults["camera_mode"])
-    parser.add_argument("--ground_truth", type=Path, help="poses of the images, to compare")
+    parser.add_argument("--ground_truth", type=cli.file, help="poses of the images, to compare")
     parser.add_argument("--report", action="store_true", help="write report.html")
     args = vars(parser.parse_args(argv))
+    args.pop("verbose")
     return run(args.pop("images"), args.pop("outputs"), pairs_mode=args.pop("pairs"), **args)
 
 
 if __name__ == "__main__":
-    logging.basicConfig(level=logging.INFO, format="[%(asctime)s %(levelname)s] %(message)s")
-    main()
+    cli.run(main)
