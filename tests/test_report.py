@@ -95,6 +95,7 @@ def test_wrong_query_first_failed_and_summarized(run, tmp_path):
     canvas = seen["canvas"]
     blue = np.abs(canvas.astype(int) - BLUE).max(-1) <= 60
     assert colour_fraction(canvas, BLUE) > 1e-4
+    assert colour_fraction(canvas, RED, 40) > 1e-5  # the arrow to the wrong camera
     columns = np.where(blue.any(0))[0]
     assert columns.max() - columns.min() > 0.25 * canvas.shape[1]
 

@@ -249,7 +249,7 @@ def _legend(localized: int, failed: int, outside: int) -> str:
     parts = [swatch.format("#4da3ff", "database cameras")]
     parts.append(swatch.format("#ff8c00", f"localized queries ({localized})"))
     if failed:
-        away = f"; {outside} outside the view: zoom out" if outside else ""
+        away = f"; {outside} off the view, the red arrow points to it: zoom out" if outside else ""
         parts.append(swatch.format("#d62728", f"failed ({failed}{away})"))
     return f"<p class=legend>Drag to rotate, wheel to zoom.{''.join(parts)}</p>"
 
