@@ -41,12 +41,7 @@ def _move(results, name, shift):
 
 @pytest.fixture(scope="module")
 def run(tmp_path_factory):
-    root = tmp_path_factory.mktemp("report")
-    files = ts.write_triangulated(root)
-    files["results"] = localization.main(
-        files["sfm"], files["queries"], files["query_pairs"], files["features"], files["matches"],
-        root / "results.txt",
-    )  # fmt: skip
+    files = ts.write_localized(tmp_path_factory.mktemp("report"))
     _move(files["results"], WRONG, SHIFT)
     errors = evaluation.query_errors(files["results"], files["ground_truth"])
     files["errors"] = {n: {"position": p, "rotation": r} for n, (p, r) in errors.items()}

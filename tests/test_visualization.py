@@ -6,18 +6,12 @@ import pycolmap
 import pytest
 import toy_scene as ts
 
-from mambaglue_loc import localization, visualization
+from mambaglue_loc import visualization
 
 
 @pytest.fixture(scope="module")
 def toy(tmp_path_factory):
-    root = tmp_path_factory.mktemp("toy")
-    files = ts.write_triangulated(root)
-    files["results"] = localization.main(
-        files["sfm"], files["queries"], files["query_pairs"], files["features"], files["matches"],
-        root / "results.txt",
-    )  # fmt: skip
-    return files
+    return ts.write_localized(tmp_path_factory.mktemp("toy"))
 
 
 def test_pair_matches_png(toy, tmp_path):

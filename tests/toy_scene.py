@@ -210,3 +210,15 @@ def write_triangulated(root: Path) -> dict:
         files["matches"],
     )  # fmt: skip
     return files
+
+
+def write_localized(root: Path) -> dict:
+    """`write_triangulated`, then the queries localized with our pipeline step (key "results")."""
+    from mambaglue_loc import localization
+
+    files = write_triangulated(root)
+    files["results"] = localization.main(
+        files["sfm"], files["queries"], files["query_pairs"], files["features"], files["matches"],
+        root / "results.txt",
+    )  # fmt: skip
+    return files
