@@ -119,3 +119,22 @@ def test_without_ground_truth_not_verified_fewest_inliers_first(run, tmp_path):
     day, night = inliers[:2], inliers[2:]  # grouped by condition (day first, by name)
     assert day == sorted(day) and len(night) == 1
     assert "not verified (no ground truth)" in page and "queries failed" not in page
+
+
+def test_database_images_not_registered_or_off_the_truth_are_named(run, tmp_path):
+    # The SfM report's rules: a photo left out of the model, or registered beyond 5 m, 10°.
+    errors = {**run["errors"], "db/db_0002.jpg": {"position": 40.0, "rotation": 3.0}}
+    page = write_report(
+        tmp_path / "report.html", title="toy", tables=[], model=run["sfm"],
+        image_dir=run["images"], features=run["features"], pairs=run["db_pairs"],
+        matches=run["matches"], results=run["results"], errors=errors,
+        unregistered=["db/db_0099.jpg"],
+    ).read_text()  # fmt: skip
+    summary = " ".join(re.findall(r'<p class="summary">(.*?)</p>', page))
+    assert "1 image not registered</span>: db/db_0099.jpg" in summary
+    assert (
+        "1 registered image beyond 5 m, 10° of the truth</span>: db/db_0002.jpg (40.0 m" in summary
+    )
+    scene = json.loads(re.search(r'<script id="scene" type="application/json">(.*?)</script>',
+                                 page).group(1))  # fmt: skip
+    assert len(scene["failed"]) == 2  # the wrong query and the wrong database camera, in red

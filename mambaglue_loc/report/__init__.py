@@ -12,7 +12,7 @@ sees most of its correspondences, the inliers drawn and its verdict (`page`); th
 few database pairs; the timings of each step.
 """
 
-from .page import judge, write_report
+from .page import write_report
 from .scene import scene_data
 
-__all__ = ["judge", "scene_data", "write_report"]
+__all__ = ["scene_data", "write_report"]

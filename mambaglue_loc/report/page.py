@@ -97,16 +97,23 @@ def card_id(name: str) -> str:
     return "card-" + re.sub(r"[^A-Za-z0-9_.-]", "-", name)
 
 
-def _names(names: Sequence[str], errors: dict[str, dict], linked: Collection[str]) -> str:
-    """A short list of names, each linked to its card if it has one, with its error."""
+def _count(n: int, word: str) -> str:
+    return f"{n} {word}{'' if n == 1 else 's'}"
+
+
+def _short(error: dict[str, float]) -> str:
+    return f"{error['position']:.1f} m, {error['rotation']:.1f}°"
+
+
+def _names(names: Sequence[str], notes: dict[str, str], linked: Collection[str]) -> str:
+    """A short list of names, each linked to its card if it has one, with its note."""
     items = []
     for name in names[:LISTED]:
         text = html.escape(name)
         if name in linked:
             text = f'<a href="#{card_id(name)}">{text}</a>'
-        if name in errors and np.isfinite(errors[name]["position"]):
-            e = errors[name]
-            text += f" ({e['position']:.1f} m, {e['rotation']:.1f}°)"
+        if name in notes:
+            text += f" ({html.escape(notes[name])})"
         items.append(text)
     more = f" and {len(names) - LISTED} more" if len(names) > LISTED else ""
     return ", ".join(items) + more
@@ -128,9 +135,13 @@ def summary(
     )
     threshold = f"{LOOSEST[0]:g} m, {LOOSEST[1]:g}°"
     if failed:
+        notes = {
+            n: "not localized" if verdicts[n].badness == np.inf else _short(errors[n])
+            for n in failed
+        }
         lines.append(
             f'<span class="fail">{len(failed)} of {len(verdicts)} queries failed</span> '
-            f"(not localized, or beyond {threshold} of the truth): {_names(failed, errors, linked)}"
+            f"(not localized, or beyond {threshold} of the truth): {_names(failed, notes, linked)}"
         )
     elif any(v.status == "unverified" for v in verdicts.values()):
         lines.append(f"All {len(verdicts)} queries localized, not verified (no ground truth).")
@@ -141,13 +152,14 @@ def summary(
         )
     if unregistered:
         lines.append(
-            f'<span class="fail">{len(unregistered)} images not registered</span>: '
+            f'<span class="fail">{_count(len(unregistered), "image")} not registered</span>: '
             + _names(unregistered, {}, ())
         )
     if db_failed:
+        off = _count(len(db_failed), "registered image")
         lines.append(
-            f'<span class="fail">{len(db_failed)} registered images beyond {threshold} of the '
-            f"truth</span>: {_names(db_failed, errors, ())}"
+            f'<span class="fail">{off} beyond {threshold} of the truth</span>: '
+            + _names(db_failed, {n: _short(errors[n]) for n in db_failed}, ())
         )
     return "".join(f'<p class="summary">{line}</p>' for line in lines)
 
