@@ -32,6 +32,7 @@ def run(photos, tmp_path_factory):
     out = sfm.run(
         photos / "images",
         outputs,
+        extractor="sift",
         matcher=MATCHER,
         queries=photos / "queries" / "queries_with_intrinsics.txt",
         ground_truth=photos / "poses.txt",
@@ -66,7 +67,11 @@ def test_day_photos_mixed_with_night_register(tmp_path):
     # first of the walk, with one day neighbour, for some seeds); every day photo registers.
     root = render_photos(tmp_path / "photos", 12, seed=0, num_night=3)
     out = sfm.run(
-        root / "images", tmp_path / "outputs", matcher=MATCHER, ground_truth=root / "poses.txt"
+        root / "images",
+        tmp_path / "outputs",
+        extractor="sift",
+        matcher=MATCHER,
+        ground_truth=root / "poses.txt",
     )
     summary = out["summary"]
     registered = set(summary["errors"])
@@ -116,6 +121,7 @@ def test_rerun_skips_every_step(run, photos, tmp_path):
     again = sfm.run(
         photos / "images",
         outputs,
+        extractor="sift",
         matcher=MATCHER,
         queries=photos / "queries" / "queries_with_intrinsics.txt",
     )
@@ -128,7 +134,7 @@ def test_rerun_skips_every_step(run, photos, tmp_path):
     for name in ("photo_0001.jpg", "photo_0002.jpg"):
         (fewer / name).write_bytes((photos / "images" / name).read_bytes())
     with pytest.raises(ValueError, match="differ from those of .*images.txt.*new --outputs"):
-        sfm.run(fewer, outputs, matcher=MATCHER)
+        sfm.run(fewer, outputs, extractor="sift", matcher=MATCHER)
 
 
 def test_same_seed_same_model(run, photos, tmp_path):
@@ -173,7 +179,7 @@ def test_one_image(photos, tmp_path):
     images.mkdir()
     (images / "a.jpg").write_bytes((photos / "images" / "photo_0001.jpg").read_bytes())
     with pytest.raises(ValueError, match="at least 2 images.*has 1"):
-        sfm.run(images, tmp_path / "outputs", matcher=MATCHER)
+        sfm.run(images, tmp_path / "outputs", extractor="sift", matcher=MATCHER)
     assert not (tmp_path / "outputs").exists()
 
 
@@ -184,7 +190,7 @@ def test_corrupt_jpeg(photos, tmp_path):
         data = (photos / "images" / f"photo_000{k}.jpg").read_bytes()
         (images / f"{k}.jpg").write_bytes(data[: len(data) // 2] if k == 2 else data)
     with pytest.raises(ValueError, match="2.jpg.*(corrupt|truncated)"):
-        sfm.run(images, tmp_path / "outputs", matcher=MATCHER)
+        sfm.run(images, tmp_path / "outputs", extractor="sift", matcher=MATCHER)
     assert not (tmp_path / "outputs").exists()
 
 
@@ -196,5 +202,5 @@ def test_two_images_that_do_not_overlap(tmp_path):
         image, _ = render_view(scene, intrinsics(320, 240, 275.0), look([0, 0, 1.6], yaw), 320, 240)
         cv2.imwrite(str(images / name), image[..., ::-1])
     with pytest.raises(RuntimeError, match="(verification|no model).*overlap"):
-        sfm.run(images, tmp_path / "outputs", matcher=MATCHER)
+        sfm.run(images, tmp_path / "outputs", extractor="sift", matcher=MATCHER)
     assert _no_leftovers(tmp_path / "outputs")
