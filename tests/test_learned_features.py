@@ -13,6 +13,7 @@ from feature_images import homography
 from mambaglue_loc import check, extract_features, io, match_features, released
 from mambaglue_loc.matchers.learned import LearnedMatcher
 from mambaglue_loc.matching import check_features, default_matcher
+from mambaglue_loc.models.mambaglue import LightGlue, MambaGlue, read_released_lightglue
 from mambaglue_loc.plugins.hloc import MambaGlueMatcher
 from mambaglue_loc.synthetic.photos import render_photos
 from pipelines import sfm
@@ -162,3 +163,38 @@ def test_sfm_defaults_to_aliked_and_released_lightglue(tmp_path):
     assert summary["registered"] == 6 and summary["points"] > 150
     assert "aliked+aliked+lightglue" in summary["run"]
     assert max(e["rotation"] for e in summary["errors"].values()) < 1.0  # degrees
+
+
+def test_mambaglue_started_from_released_lightglue_matches_as_it(features, photos):
+    """Issue 49's start: MambaGlue at the paper's size from the released ALIKED LightGlue
+    matches exactly as that LightGlue at step 0, and its Mamba branch gets gradients."""
+    state = read_released_lightglue("aliked_lightglue")["model"]
+    f0, f1 = (io.read_features(features["aliked"], n) for n in photos[1][0])
+    data = {
+        f"image{i}": {
+            "keypoints": torch.from_numpy(f["keypoints"])[None].float(),
+            "descriptors": torch.from_numpy(f["descriptors"]).t()[None].float(),
+            "image_size": torch.from_numpy(f["image_size"])[None].float(),
+        }
+        for i, f in sides(f0, f1)
+    }
+    for overrides in ADAPTIVE.values():
+        released_lg = LightGlue(features="aliked", weights="released:aliked_lightglue", **overrides)
+        model = MambaGlue.untrained("aliked", **overrides)
+        model.start_from_lightglue(state)
+        with torch.inference_mode():
+            expected = released_lg.eval()(data)["matches0"]
+            got = model.eval()(data)["matches0"]
+        assert int((expected > -1).sum()) > 300
+        assert torch.equal(got, expected)
+    first = model.layers[4].mixer.ffn[0].weight
+    assert not first[:, 512:].any()  # the Mamba branch's columns start at zero
+    few = {
+        k: {**v, "keypoints": v["keypoints"][:, :128], "descriptors": v["descriptors"][:, :128]}
+        for k, v in data.items()
+    }
+    loss = -model.train()(few)["log_assignments"][-1].logsumexp(-1).mean()
+    loss.backward()
+    assert first.grad[:, 512:].abs().sum() > 0
+    with pytest.raises(ValueError, match="Not a LightGlue of this model's size"):
+        MambaGlue.untrained("sift").start_from_lightglue(state)

@@ -441,6 +441,21 @@ class Confidence(nn.Module):
     def logits(self, x: torch.Tensor) -> torch.Tensor:
         return self.net(x.detach()).squeeze(-1)
 
+    @torch.no_grad()
+    def start_as_linear(self, weight: torch.Tensor, bias: torch.Tensor, shift: float = 64.0):
+        """Make the deep head compute the logit w.x + b of a linear head, and leave it free to
+        learn more: one hidden unit per layer carries w.x + b + `shift` (GELU is the identity
+        above 6 in float32, so the shift keeps it linear for logits above -58, far below any
+        threshold), the last linear removes the shift; the other units keep their random
+        start and enter the output through weights that start at zero."""
+        first, second, last = self.net[0], self.net[2], self.net[4]
+        first.weight[0], first.bias[0] = weight.reshape(-1), bias.reshape(()) + shift
+        second.weight[:, 0] = 0.0
+        second.weight[0], second.bias[0] = 0.0, 0.0
+        second.weight[0, 0] = 1.0
+        last.weight.zero_()
+        last.weight[0, 0], last.bias[0] = 1.0, -shift
+
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         return torch.sigmoid(self.logits(x))
 
@@ -653,6 +668,38 @@ class MambaGlue(nn.Module):
         first.weight[minus, others], first.weight[minus, dim + others] = -1.0, 1.0
         first.bias[-2:] = torch.tensor([c, -c])
         last.weight[partner, -2] = gain / dim**0.5
+
+    @torch.no_grad()
+    def start_from_lightglue(self, state: dict) -> None:
+        """Start this MambaGlue from the weights of a LightGlue of the same size (`state` in
+        this file's names: the released ones are `read_released_lightglue(name)["model"]`).
+
+        Every module the two share is copied: input projection, positional encoding, self- and
+        cross-attention, update MLPs, match assignment. The Mamba branch enters the mixer's
+        update MLP through columns that start at zero, and each deep confidence head starts as
+        the linear one (`Confidence.start_as_linear`), so at step 0 the model matches as that
+        LightGlue does; what MambaGlue adds keeps its random start, for training to move.
+        """
+        if self.conf["mixer"] != "mamba_attention" or self.conf["confidence_head"] != "deep":
+            raise ValueError("start_from_lightglue starts a MambaGlue (Mamba mixer, deep heads)")
+        own, dim = self.state_dict(), self.conf["descriptor_dim"]
+        expected = {k for k in own if ".mamba." not in k and not k.startswith("confidence.")}
+        given = {k for k in state if not k.startswith("confidence.")}
+        if given != expected:
+            raise ValueError(
+                f"Not a LightGlue of this model's size: {len(given - expected)} unexpected and "
+                f"{len(expected - given)} missing parameters, e.g. {sorted(given ^ expected)[:3]}"
+            )
+        for key in given:
+            target, value = own[key], state[key]
+            if key.endswith(".mixer.ffn.0.weight"):  # reads [x | s]; here [x | s | Scan | f(x)]
+                target.zero_()
+                target[:, : 2 * dim] = value
+            else:
+                target.copy_(value)
+        for i, head in enumerate(self.confidence):
+            linear = f"confidence.{i}.net."
+            head.start_as_linear(state[linear + "weight"], state[linear + "bias"])
 
     @classmethod
     def untrained(cls, features: str | None = None, **conf) -> MambaGlue:
