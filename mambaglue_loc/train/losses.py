@@ -41,17 +41,40 @@ def assignment_nll(
     return nll_pos + nll_neg, {"nll_pos": nll_pos.detach(), "nll_neg": nll_neg.detach()}
 
 
+def soft_assignment_nll(
+    log_assignment: torch.Tensor, teacher: torch.Tensor, unmatchable_weight: float = 0.5
+) -> torch.Tensor:
+    """`assignment_nll` with a teacher's assignment probabilities as soft labels: its matches
+    weigh each entry of the M x N part, its unmatchable probabilities each dustbin entry."""
+    weights = teacher.exp()
+    m, n = log_assignment.shape[1] - 1, log_assignment.shape[2] - 1
+    nll_pos = -_masked_mean(log_assignment[:, :m, :n], weights[:, :m, :n])
+    nll_neg0 = -_masked_mean(log_assignment[:, :m, -1], weights[:, :m, -1])
+    nll_neg1 = -_masked_mean(log_assignment[:, -1, :n], weights[:, -1, :n])
+    return nll_pos + unmatchable_weight * (nll_neg0 + nll_neg1)
+
+
 def matching_loss(
-    outputs: dict, batch: dict, unmatchable_weight: float = 0.5
+    outputs: dict, batch: dict, unmatchable_weight: float = 0.5, distill_weight: float = 0.0
 ) -> tuple[torch.Tensor, dict]:
-    """Stage 1: the NLL averaged over all layers."""
+    """Stage 1: the NLL averaged over all layers; with `distill_weight` and a teacher's last
+    log assignment in the batch (`teacher_log_assignment`, training only), plus that weight
+    times the NLL of the teacher's soft assignment, so that what the teacher knows is kept."""
     per_layer = [
         assignment_nll(la, batch["gt_matches0"], batch["gt_matches1"], unmatchable_weight)
         for la in outputs["log_assignments"]
     ]
     loss = torch.stack([nll for nll, _ in per_layer]).mean(0).mean()
-    metrics = {"loss": loss.detach(), "last_layer_nll": per_layer[-1][0].detach().mean()}
+    metrics = {"last_layer_nll": per_layer[-1][0].detach().mean()}
     metrics.update({k: v.mean() for k, v in per_layer[-1][1].items()})
+    teacher = batch.get("teacher_log_assignment")
+    if distill_weight and teacher is not None:
+        layers, w = outputs["log_assignments"], unmatchable_weight
+        distill = torch.stack([soft_assignment_nll(la, teacher, w) for la in layers])
+        distill = distill.mean()
+        loss = loss + distill_weight * distill
+        metrics["distill_nll"] = distill.detach()
+    metrics["loss"] = loss.detach()
     return loss, metrics
 
 

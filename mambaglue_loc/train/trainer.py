@@ -268,14 +268,29 @@ def stage_parameters(model: MambaGlue, stage: dict) -> list[torch.nn.Parameter]:
     return params
 
 
+def build_teacher(conf: dict, device) -> MambaGlue | None:
+    """The frozen teacher of the distillation term (`teacher`: weights of a LightGlue preset,
+    e.g. `released:aliked_lightglue`; a stage's `loss_options.distill_weight` weighs it), in
+    train mode for its per-layer outputs (LightGlue has no dropout or batch norm)."""
+    if not conf.get("teacher"):
+        return None
+    features = conf["model"].get("features")
+    teacher = PRESETS["lightglue"](features=features, weights=conf["teacher"]).to(device)
+    return teacher.requires_grad_(False).train()
+
+
 def load_init_weights(model: MambaGlue, weights: str | Path, skip: tuple[str, ...] = ()) -> None:
     """Start from trained weights; parameters whose names start with a prefix of `skip` keep
     their initialisation (`init_skip: [confidence.]` gives a preset new confidence heads on
-    frozen matching weights). Everything else must fit the model exactly."""
-    if not skip:
-        model.load_weights(weights)
-        return
+    frozen matching weights). Everything else must fit the model exactly, but for a MambaGlue
+    started from a LightGlue's weights (`released:aliked_lightglue`): `start_from_lightglue`."""
     checkpoint = MambaGlue._read_weights(weights)
+    if checkpoint.get("conf", {}).get("mixer") == "attention" != model.conf["mixer"]:
+        model.start_from_lightglue(checkpoint["model"])  # MambaGlue from a LightGlue
+        return
+    if not skip:
+        model._load_checkpoint(checkpoint)
+        return
     state = {k: v for k, v in checkpoint["model"].items() if not k.startswith(skip)}
     try:
         missing, unexpected = model.load_state_dict(state, strict=False)
@@ -327,6 +342,7 @@ def train(
     if step == 0 and conf.get("init_weights"):  # fine-tuning: trained weights, not the init
         load_init_weights(model, conf["init_weights"], tuple(conf.get("init_skip", ())))
         logger.info("Starting from the weights %s", conf["init_weights"])
+    teacher = build_teacher(conf, device)
     output.mkdir(parents=True, exist_ok=True)  # only now: a refused run leaves nothing behind
     with open(output / "conf.yaml", "w") as f:
         yaml.safe_dump(conf, f, sort_keys=False)
@@ -381,6 +397,9 @@ def train(
             indices = batch_indices(conf["seed"], local, stage["batch_size"], size)
             batch = to_device(collate([dataset[i] for i in indices]), device)
             started = time.perf_counter()
+            if teacher is not None and stage["loss"] == "matching":
+                with torch.no_grad():
+                    batch["teacher_log_assignment"] = teacher(batch)["log_assignments"][-1]
             with autocast(device, conf["precision"]):
                 outputs = model(batch)
                 loss, metrics = loss_fn(outputs, batch)
