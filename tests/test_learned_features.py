@@ -3,7 +3,6 @@ hloc's layout, a COLMAP model from them, and our LightGlue on the released weigh
 kornia's on pairs of a real photograph."""
 
 import cv2
-import kornia.feature
 import matplotlib.cbook
 import numpy as np
 import pytest
@@ -11,6 +10,7 @@ import torch
 from feature_images import homography
 
 from mambaglue_loc import check, extract_features, io, match_features, released
+from mambaglue_loc.benchmark.released import kornia_lightglue
 from mambaglue_loc.matchers.learned import LearnedMatcher
 from mambaglue_loc.matching import check_features, default_matcher
 from mambaglue_loc.models.mambaglue import LightGlue, MambaGlue, read_released_lightglue
@@ -59,21 +59,6 @@ def test_files_in_hlocs_layout(features, photos, extractor):
     np.testing.assert_allclose(np.linalg.norm(desc, axis=0), 1, atol=2e-3)  # float16 in the file
 
 
-def _kornia_lightglue(extractor: str, overrides: dict) -> torch.nn.Module:
-    """kornia's LightGlue on the same released file (`features=None` downloads nothing), its
-    keys renamed as kornia's own loader renames them."""
-    net = kornia.feature.LightGlue(features=None, input_dim=128, **overrides).eval()
-    state = torch.load(released.weights_path(f"{extractor}_lightglue"), weights_only=True)
-    for i in range(9):
-        for block in ("self_attn", "cross_attn"):
-            old, new = f"{block}.{i}.", f"transformers.{i}.{block}."
-            state = {k.replace(old, new) if k.startswith(old) else k: v for k, v in state.items()}
-    missing, unexpected = net.load_state_dict(state, strict=False)
-    assert missing == ["confidence_thresholds"]  # a buffer computed from the conf
-    assert all(k.startswith("log_assignment.") and k.endswith(".r") for k in unexpected)
-    return net
-
-
 @pytest.mark.parametrize("adaptive", ADAPTIVE)
 @pytest.mark.parametrize("extractor", EXTRACTORS)
 def test_released_lightglue_matches_kornias(features, photos, extractor, adaptive):
@@ -81,22 +66,14 @@ def test_released_lightglue_matches_kornias(features, photos, extractor, adaptiv
     ours = LearnedMatcher(
         {**match_conf(EXTRACTORS[extractor]), "precision": "fp32", "model": overrides}
     )
-    theirs = _kornia_lightglue(extractor, overrides)
+    theirs = kornia_lightglue(f"{extractor}_lightglue", **overrides)
     same = total = matched = 0
     for pair in photos[1]:
         f0, f1 = (io.read_features(features[extractor], n) for n in pair)
         flat = {f"{k}{i}": torch.as_tensor(v) for i, f in sides(f0, f1) for k, v in f.items()}
         ours_m0 = ours(flat)["matches0"]
-        images = {
-            f"image{i}": {
-                "keypoints": torch.from_numpy(f["keypoints"])[None].float(),
-                "descriptors": torch.from_numpy(f["descriptors"]).t()[None].float(),
-                "image_size": torch.from_numpy(f["image_size"])[None].float(),
-            }
-            for i, f in sides(f0, f1)
-        }
         with torch.inference_mode():
-            theirs_m0 = theirs(images)["matches0"][0]
+            theirs_m0 = theirs(model_input(f0, f1))["matches0"][0]
         same += int((ours_m0 == theirs_m0).sum())
         total += len(theirs_m0)
         matched += int((theirs_m0 > -1).sum())
@@ -106,6 +83,18 @@ def test_released_lightglue_matches_kornias(features, photos, extractor, adaptiv
 
 def sides(f0: dict, f1: dict):
     return zip("01", (f0, f1), strict=True)
+
+
+def model_input(f0: dict, f1: dict) -> dict:
+    """Two images' features from a file as the models' input (a batch of one, N x D)."""
+    return {
+        f"image{i}": {
+            "keypoints": torch.from_numpy(f["keypoints"])[None].float(),
+            "descriptors": torch.from_numpy(f["descriptors"]).t()[None].float(),
+            "image_size": torch.from_numpy(f["image_size"])[None].float(),
+        }
+        for i, f in sides(f0, f1)
+    }
 
 
 def match_conf(matcher: str) -> dict:
@@ -170,14 +159,7 @@ def test_mambaglue_started_from_released_lightglue_matches_as_it(features, photo
     matches exactly as that LightGlue at step 0, and its Mamba branch gets gradients."""
     state = read_released_lightglue("aliked_lightglue")["model"]
     f0, f1 = (io.read_features(features["aliked"], n) for n in photos[1][0])
-    data = {
-        f"image{i}": {
-            "keypoints": torch.from_numpy(f["keypoints"])[None].float(),
-            "descriptors": torch.from_numpy(f["descriptors"]).t()[None].float(),
-            "image_size": torch.from_numpy(f["image_size"])[None].float(),
-        }
-        for i, f in sides(f0, f1)
-    }
+    data = model_input(f0, f1)
     for overrides in ADAPTIVE.values():
         released_lg = LightGlue(features="aliked", weights="released:aliked_lightglue", **overrides)
         model = MambaGlue.untrained("aliked", **overrides)

@@ -70,19 +70,21 @@ def photo_pairs(num_pairs: int, keypoints: int) -> list[tuple[dict, dict]]:
     return pairs
 
 
-def kornia_lightglue(mode: str) -> torch.nn.Module:
-    """kornia's LightGlue on the released `aliked_lightglue` file, keys renamed as kornia's own
+def kornia_lightglue(weights: str = "aliked_lightglue", **conf) -> torch.nn.Module:
+    """kornia's LightGlue on a released file of weights, its keys renamed as kornia's own
     loader renames them (its `from_pretrained` would download)."""
     import kornia.feature
 
-    net = kornia.feature.LightGlue(features=None, input_dim=128, **MODES[mode]).eval()
-    state = torch.load(released.weights_path("aliked_lightglue"), weights_only=True)
+    net = kornia.feature.LightGlue(features=None, input_dim=128, **conf).eval()
+    state = torch.load(released.weights_path(weights), weights_only=True)
     for i in range(net.conf.n_layers):
         for block in ("self_attn", "cross_attn"):
             old, new = f"{block}.{i}.", f"transformers.{i}.{block}."
             state = {k.replace(old, new) if k.startswith(old) else k: v for k, v in state.items()}
-    net.load_state_dict(state, strict=False)  # only the unused `log_assignment.{i}.r` is left
-    return net
+    missing, unexpected = net.load_state_dict(state, strict=False)
+    if missing != ["confidence_thresholds"] or any(not k.endswith(".r") for k in unexpected):
+        raise ValueError(f"{weights} does not fit kornia's LightGlue: {missing}, {unexpected}")
+    return net  # a buffer computed from the conf is missing, the unused log_assignment.{i}.r left
 
 
 def benchmark_matching(pairs: list, repeats: int) -> dict:
@@ -93,7 +95,7 @@ def benchmark_matching(pairs: list, repeats: int) -> dict:
         ours = LearnedMatcher(
             {k: v for k, v in conf.items() if k != "name"} | {"model": MODES[mode]}
         )
-        theirs = kornia_lightglue(mode)
+        theirs = kornia_lightglue(**MODES[mode])
         times: dict = {"ours": [], "kornia": []}
         same = []
         for f0, f1 in pairs:
