@@ -45,7 +45,6 @@ from mambaglue_loc.train.data import (
     PhotoCache,
     build_caches,
     discover_photos,
-    sift_extractor,
     textured_photos,
 )
 from mambaglue_loc.train.trainer import build_model, export_weights, load_conf, train
@@ -63,7 +62,6 @@ def pack(conf: dict, output: Path) -> Path:
     photo's file name decides its split, and the sorted paths decide which photo each pair
     uses. The bytes are JPEG whatever the suffix; OpenCV reads an image by its content."""
     data = conf["data"]["homography"]
-    extractor = sift_extractor()
     tmp = output.with_name(output.name + ".partial")
     shutil.rmtree(tmp, ignore_errors=True)
     count = 0
@@ -72,7 +70,7 @@ def pack(conf: dict, output: Path) -> Path:
             photos = PhotoCache(
                 discover_photos(data["photo_dirs"], split, data["val_percent"]), data["max_side"]
             )
-            for i in textured_photos(photos, extractor, data["min_photo_keypoints"]):
+            for i in textured_photos(photos, data["min_photo_keypoints"]):
                 target = tmp / "photos" / str(photos.paths[i]).lstrip("/")
                 target.parent.mkdir(parents=True, exist_ok=True)
                 image = cv2.cvtColor(photos[i], cv2.COLOR_RGB2BGR)

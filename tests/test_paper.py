@@ -167,6 +167,59 @@ def test_quick_benchmark_end_to_end(tmp_path):
     assert again.read_text().split("### Table I")[1] == text.split("### Table I")[1]
 
 
+def test_sift_caches_keep_their_names():
+    """The extractor key changed no SIFT cache's name: the pairs already built stay valid."""
+    from pathlib import Path
+
+    from mambaglue_loc.train.data import cache_base
+    from mambaglue_loc.train.trainer import load_conf
+
+    conf = load_conf(ev.DEFAULT_TRAIN_CONF)
+    assert cache_base(conf, "homography", "train").name == "homography-train-757cbc9d.h5"
+    assert cache_base(conf, "scenes", "val").name == "scenes-val-2122e6ec.h5"
+    day = ev.pair_conf(conf, "day", 1024)
+    assert ev.cache_path(Path("c"), day, 20000, "day").name == "homography-eval-day-550d4b32.h5"
+    aliked = ev.pair_conf(conf, "day", 1024, extractor="aliked")
+    assert ev.cache_path(Path("c"), aliked, 20000, "day").name.startswith("homography-eval-aliked")
+    assert pose.cache_path(Path("c"), pose.confs["default"]).name == "pose-eval-234ddc88.h5"
+    assert pose.cache_path(Path("c"), pose.confs["quick"]).name == "pose-eval-92a5da7f.h5"
+
+
+def test_aliked_and_released_lightglue_on_quick_homographies_and_poses(tmp_path):
+    """The --quick sizes with ALIKED features and LightGlue's released ALIKED weights: the
+    features are ALIKED's (no scales/oris, the budget kept), the matches mostly right; a SIFT
+    matcher on them is refused before any work."""
+    torch.manual_seed(0)
+    photos, cache = paper.quick_photos(tmp_path / "photos"), tmp_path / "cache"
+    with pytest.raises(ValueError, match="weights for sift features, not aliked"):
+        ev.evaluate(["mambaglue"], tmp_path / "no.md", photo_dirs=photos, cache_dir=cache,
+                    extractor="aliked")  # fmt: skip
+    assert not cache.exists()
+    output = ev.evaluate(
+        ["aliked+lightglue"], tmp_path / "h.md", num_pairs=2, max_keypoints=128,
+        photo_dirs=photos, cache_dir=cache, ransac_seeds=2, full_depth=False, extractor="aliked",
+    )  # fmt: skip
+    report = json.loads(output.with_suffix(".json").read_text())
+    assert report["extractor"] == "aliked" and "128 aliked keypoints" in output.read_text()
+    _, pairs, _ = ev.held_out_pairs(
+        ev.load_conf(ev.DEFAULT_TRAIN_CONF), "day", report["seed"], 2, 128, photos, cache, "aliked"
+    )
+    feats = pairs[0][0]
+    assert "oris" not in feats and "scales" not in feats
+    assert feats["descriptors"].shape[0] == 128 and 0 < len(feats["keypoints"]) <= 128
+    assert report["results"]["day"]["aliked+lightglue"]["precision"] > 60
+    pose_out = pose.evaluate(
+        ["aliked+lightglue"], tmp_path / "pose.json", "quick", cache, extractor="aliked"
+    )
+    day = json.loads(pose_out.read_text())["results"]["day"]["aliked+lightglue"]
+    assert day["precision"] > 80 and day["lo-ransac_auc@20deg"] > 50
+    assert any(p.name.startswith("pose-eval-aliked-") for p in cache.iterdir())
+    assert paper.variant_label("aliked+lightglue (released)", "aliked+lightglue",
+                               "aliked+lightglue (full depth)")  == (
+        "aliked+lightglue (released, full depth)"
+    )  # fmt: skip
+
+
 def test_init_skip_puts_new_heads_on_frozen_matching_weights():
     from mambaglue_loc.models import LightGlue
     from mambaglue_loc.train.trainer import load_init_weights

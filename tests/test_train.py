@@ -16,7 +16,13 @@ import yaml
 from mambaglue_loc.models import MambaGlue
 from mambaglue_loc.models.mambaglue import PRESETS
 from mambaglue_loc.presets import CONFIG_DIR
-from mambaglue_loc.train.data import CachedPairs, cache_paths, discover_photos
+from mambaglue_loc.train.data import (
+    CachedPairs,
+    build_cache,
+    cache_base,
+    cache_paths,
+    discover_photos,
+)
 from mambaglue_loc.train.ground_truth import IGNORE, UNMATCHABLE, matches_from_homography
 from mambaglue_loc.train.losses import assignment_nll, confidence_loss, ranking_auc
 from mambaglue_loc.train.trainer import (
@@ -254,6 +260,30 @@ def test_a_stage_data_options_label_its_own_cache(tmp_path: Path):
     assert np.array_equal(default >= 0, relabelled >= 0)  # the same matches
     near_miss = (default == IGNORE) & (relabelled == UNMATCHABLE)
     assert near_miss.any() and np.all(relabelled[default == UNMATCHABLE] == UNMATCHABLE)
+
+
+def test_aliked_pairs_are_cached_without_orientations_in_a_cache_of_their_own(tmp_path: Path):
+    """The data conf's `extractor` picks the features (RGB for ALIKED, no scales/oris) and names
+    the cache; `extractor: sift` spelled out keeps the SIFT cache's name."""
+    torch.set_num_threads(1)
+    conf = tiny_conf(tmp_path, steps=1)
+    sift = conf["data"]["homography"]
+    spelled_out = conf | {"data": {**conf["data"], "homography": sift | {"extractor": "sift"}}}
+    assert cache_paths(spelled_out, "homography", "val") == cache_paths(conf, "homography", "val")
+    data = {k: v for k, v in sift.items() if k != "max_orientation_error"} | {"extractor": "aliked"}
+    aliked = conf | {"data": {**conf["data"], "homography": data}}
+    base = cache_base(aliked, "homography", "val")
+    assert base.name.startswith("homography-aliked-val-")
+    assert base != cache_base(conf, "homography", "val")
+    pairs = CachedPairs([build_cache(base, "homography", data, "val", 2, seed=0)], 64)
+    assert len(pairs) == 2
+    image = pairs[0]["image0"]
+    assert set(image) == {"keypoints", "descriptors", "mask", "image_size"}
+    assert image["descriptors"].shape == (64, 128) and 0 < image["mask"].sum() <= 64
+    assert (pairs[0]["gt_matches0"] >= 0).sum() >= 4  # labels from the homography alone
+    with pytest.raises(ValueError, match="needs the orientations"):  # ALIKED has none
+        bad = data | {"max_orientation_error": 30.0}
+        build_cache(tmp_path / "bad.h5", "homography", bad, "val", 1, seed=0)
 
 
 def test_a_missing_cache_shard_is_named(tmp_path: Path):

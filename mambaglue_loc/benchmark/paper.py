@@ -6,7 +6,13 @@ Sections (each cached as JSON under `--work`, so a killed run resumes by section
 Aachen runs by scene and matcher):
 - `homography` (Table I): `eval.homography.evaluate` on its held-out pairs, day and night.
 - `pose` (Table II): `eval.pose` on pairs rendered from synthetic scenes, binned by overlap.
-- `localization` (Table III): `pipelines.aachen` on several synthetic scenes per matcher.
+- `localization` (Table III): `pipelines.aachen` on several synthetic scenes per matcher, with
+  20 retrieved images per query (the README's), so that the matchers, not retrieval, decide.
+
+Each row is an entry (extractor, matcher): SIFT with NN-mutual, NN-ratio and our trained
+LightGlue and MambaGlue presets, and LightGlue's RELEASED weights on the features they were
+trained for (ALIKED, DISK; labelled "(released)"); each matcher gets its own extractor's
+features.
 - `ablation` (the figures on the exit threshold alpha and on the layers): one full-depth pass
   per pair and model records every layer's assignment and confidences; the exit test at any
   alpha (without point pruning) and a stop after layer k are then read off that pass.
@@ -43,23 +49,34 @@ from ..train.trainer import load_conf
 
 logger = logging.getLogger(__name__)
 
-MATCHERS = ["nn-mutual", "nn-ratio", "lightglue", "mambaglue"]
+RELEASED = " (released)"  # LightGlue's released weights (cvg/LightGlue), not trained here
+ENTRIES = (  # (extractor preset, matcher preset, row label)
+    ("sift", "nn-mutual", "nn-mutual"),
+    ("sift", "nn-ratio", "nn-ratio"),
+    ("sift", "lightglue", "lightglue"),
+    ("sift", "mambaglue", "mambaglue"),
+    ("aliked", "aliked+lightglue", "aliked+lightglue" + RELEASED),
+    ("disk", "disk+lightglue", "disk+lightglue" + RELEASED),
+)
+QUICK_ENTRIES = ENTRIES[:5]  # CI: DISK left out for time (tests/test_learned_features.py has it)
 ALPHAS = (0.8, 0.85, 0.9, 0.95, 0.98, 1.0)
 SECTIONS = ("homography", "pose", "localization", "ablation")
 DEEP_LABEL = "lightglue (deep regressor)"
 SIZES = {  # sized for 2 shared CPU cores; the full run's sizes are stated in docs/benchmarks.md
     "full": {
-        "homography_pairs": 30,
+        "homography_pairs": 20,
         "max_keypoints": 1024,
         "ransac_seeds": 4,
         "pose": "default",
         "aachen_seeds": [1, 2],
-        # smaller than the default scene (40 db, 15 + 15 queries, 20 pairs each): minutes each
+        # smaller than the default scene (40 db, 15 + 15 queries, 20 pairs each): minutes each;
+        # 20 retrieved images per query (the README's), so that retrieval does not decide
         "aachen": {
             "scene": {"conf": "default", "num_db": 24, "num_day": 8, "num_night": 8},
             "num_covis": 5,
-            "num_loc": 3,
+            "num_loc": 20,
         },
+        "entries": [list(e) for e in ENTRIES],
     },
     "quick": {
         "homography_pairs": 2,
@@ -73,14 +90,15 @@ SIZES = {  # sized for 2 shared CPU cores; the full run's sizes are stated in do
             "num_covis": 5,
             "num_loc": 3,
         },
+        "entries": [list(e) for e in QUICK_ENTRIES],
     },
 }
 
 
 SECTION_SIZES = {  # the sizes each section depends on: its cache is reused while they hold
-    "homography": ("homography_pairs", "max_keypoints", "ransac_seeds"),
-    "pose": ("pose",),
-    "localization": ("aachen_seeds", "aachen"),
+    "homography": ("homography_pairs", "max_keypoints", "ransac_seeds", "entries"),
+    "pose": ("pose", "entries"),
+    "localization": ("aachen_seeds", "aachen", "entries"),
     "ablation": ("homography_pairs", "max_keypoints", "ransac_seeds"),
 }
 
@@ -215,36 +233,88 @@ def quick_photos(folder: Path, count: int = 3) -> list[str]:
     return [str(folder)]
 
 
+def by_extractor(entries: list) -> dict[str, list[tuple[str, str]]]:
+    """The (matcher, label) pairs of the entries, grouped by extractor in the entries' order."""
+    groups: dict[str, list[tuple[str, str]]] = {}
+    for extractor, matcher, label in entries:
+        groups.setdefault(extractor, []).append((matcher, label))
+    return groups
+
+
+def variant_label(label: str, matcher: str, variant: str) -> str:
+    """The row label of `ev.matcher_variants`' `variant` of `matcher` for the entry `label`:
+    'mambaglue (full depth)', 'aliked+lightglue (released, full depth)'."""
+    suffix = variant[len(matcher) :].strip()
+    if not suffix:
+        return label
+    if label.endswith(")") and suffix.startswith("("):
+        return f"{label[:-1]}, {suffix[1:]}"
+    return f"{label} {suffix}"
+
+
+def relabel(rows: dict, matchers: list[tuple[str, str]], extractor: str) -> dict:
+    """`rows` keyed by variant of preset name, keyed by row label instead, each with its
+    `extractor`."""
+    out = {}
+    for variant, row in rows.items():
+        matcher, label = max(
+            ((m, lab) for m, lab in matchers if variant.startswith(m)), key=lambda x: len(x[0])
+        )
+        out[variant_label(label, matcher, variant)] = {**row, "extractor": extractor}
+    return out
+
+
 def homography_section(size: dict, work: Path, photo_dirs: list[str] | None) -> dict:
-    """Table I: eval.homography's tables for the four matchers, exit test and full depth."""
-    output = ev.evaluate(
-        MATCHERS,
-        work / "homography.md",
-        num_pairs=size["homography_pairs"],
-        max_keypoints=size["max_keypoints"],
-        photo_dirs=photo_dirs,
-        cache_dir=work.parent / "cache",
-        ransac_seeds=size["ransac_seeds"],
-    )
-    return json.loads(output.with_suffix(".json").read_text())
+    """Table I: eval.homography's tables per extractor for its entries' matchers (exit test and
+    full depth), merged; every extractor draws from the same photos with the same seed."""
+    merged: dict = {}
+    for extractor, matchers in by_extractor(size["entries"]).items():
+        output = ev.evaluate(
+            [m for m, _ in matchers],
+            work / f"homography-{extractor}.md",
+            num_pairs=size["homography_pairs"],
+            max_keypoints=size["max_keypoints"],
+            photo_dirs=photo_dirs,
+            cache_dir=work.parent / "cache",
+            ransac_seeds=size["ransac_seeds"],
+            extractor=extractor,
+        )
+        report = json.loads(output.with_suffix(".json").read_text())
+        if not merged:
+            merged = {**report, "results": {}, "exit_test": {}, "extractors": []}
+        merged["extractors"].append(extractor)
+        for key in ("results", "exit_test"):
+            for condition, rows in report[key].items():
+                merged[key].setdefault(condition, {}).update(relabel(rows, matchers, extractor))
+    return merged
 
 
 def pose_section(size: dict, work: Path) -> dict:
-    """Table II: eval.pose for the four matchers, learned ones also at full depth."""
+    """Table II: eval.pose per extractor for its entries' matchers, learned ones also at full
+    depth; the rendered images are the same for every extractor."""
     conf = pose.confs[size["pose"]]
-    pairs = pose.pose_pairs(conf, work.parent / "cache")
-    variants = ev.matcher_variants(MATCHERS)
-    return {
-        "conf": conf,
-        "num_pairs": len(pairs),
-        "pairs_per_bin": [sum(p["bin"] == b for p in pairs) for b in range(len(conf["bins"]))],
-        "overlap": [p["overlap"] for p in pairs],
-        "results": pose.evaluate_matchers(variants, pairs, conf),
-    }
+    out: dict = {"conf": conf, "results": {}}
+    for extractor, matchers in by_extractor(size["entries"]).items():
+        conf_x = {**conf, "extractor": extractor}
+        pairs = pose.pose_pairs(conf_x, work.parent / "cache")
+        variants = [
+            (variant_label(label, matcher, variant), c)
+            for matcher, label in matchers
+            for variant, c in ev.matcher_variants([matcher])
+        ]
+        for condition, rows in pose.evaluate_matchers(variants, pairs, conf_x).items():
+            rows = {label: {**row, "extractor": extractor} for label, row in rows.items()}
+            out["results"].setdefault(condition, {}).update(rows)
+        out.setdefault("num_pairs", len(pairs))
+        out.setdefault(
+            "pairs_per_bin", [sum(p["bin"] == b for p in pairs) for b in range(len(conf["bins"]))]
+        )
+        out.setdefault("overlap", [p["overlap"] for p in pairs])
+    return out
 
 
 def localization_section(size: dict, work: Path) -> dict:
-    """Table III: the Aachen flow per scene seed and matcher (each run cached by itself)."""
+    """Table III: the Aachen flow per scene seed and entry (each run cached by itself)."""
     from pipelines import aachen
 
     from ..synthetic import confs as scene_confs
@@ -260,30 +330,31 @@ def localization_section(size: dict, work: Path) -> dict:
             scene = dict(options["scene"])
             scene = {**scene_confs[scene.pop("conf")], **scene}
             dataset = generate_scene(work / f"aachen-seed{seed}" / "dataset", seed=seed, **scene)
-        for matcher in MATCHERS:
-            done = outputs / f"paper-{matcher}.json"
+        for extractor, matcher, label in size["entries"]:
+            tag = f"{extractor}+{matcher}"
+            done = outputs / f"paper-{tag}.json"
             if done.exists():
-                runs[f"{seed}/{matcher}"] = json.loads(done.read_text())
+                runs[f"{seed}/{label}"] = json.loads(done.read_text())
                 continue
-            for stale in outputs.glob(f"matches-*_sift+{matcher}.h5"):
+            for stale in outputs.glob(f"matches-*_{tag}.h5"):
                 stale.unlink()  # a killed run's matches would make the timing partial
             out = aachen.run(
                 matcher,
                 dataset,
                 outputs,
+                extractor=extractor,
                 num_covis=options.get("num_covis"),
                 num_loc=options.get("num_loc"),
                 conf={"synthetic": {"seed": seed}},
             )
             num_pairs = sum(
                 len(io.parse_pairs(p))
-                for p in (
-                    *outputs.glob("pairs-db-poses*.txt"),
-                    *outputs.glob("pairs-query-vlad*.txt"),
-                )
+                for p in (out["db_pairs"], *outputs.glob(f"pairs-query-vlad*-{extractor}.txt"))
             )
             seconds = out["timings"]["database matching"] + out["timings"]["query matching"]
             result = {
+                "extractor": extractor,
+                "matcher": matcher,
                 "recall": out["recall"],
                 "matching_pairs": num_pairs,
                 "matching_seconds": seconds,
@@ -291,8 +362,9 @@ def localization_section(size: dict, work: Path) -> dict:
                 "total_seconds": out["timings"]["total"],
             }
             io.write_text_atomic(done, json.dumps(result, indent=2) + "\n")
-            runs[f"{seed}/{matcher}"] = result
-    return {"seeds": size["aachen_seeds"], "options": options, "runs": runs}
+            runs[f"{seed}/{label}"] = result
+    entries = [list(e) for e in size["entries"]]
+    return {"seeds": size["aachen_seeds"], "options": options, "entries": entries, "runs": runs}
 
 
 def ablation_section(size: dict, work: Path, photo_dirs: list[str] | None) -> dict:
@@ -348,6 +420,14 @@ def _f(value, digits: int = 1) -> str:
     return "–" if value is None else f"{value:.{digits}f}"
 
 
+def _features(row: dict) -> str:
+    """A row's extractor as the tables name it (rows cached before entries existed: SIFT)."""
+    return FEATURE_NAMES.get(row.get("extractor", "sift"), row.get("extractor", "sift"))
+
+
+FEATURE_NAMES = {"sift": "SIFT", "aliked": "ALIKED (n16)", "disk": "DISK"}
+
+
 def homography_table(report: dict) -> list[str]:
     lines = []
     for condition, rows in report["results"].items():
@@ -355,8 +435,9 @@ def homography_table(report: dict) -> list[str]:
             "",
             f"**{condition}**",
             "",
-            "| matcher | PR@3px | matches | LO-RANSAC AUC @1/3/5px | DLT AUC @1/3/5px | layers |",
-            "|---|---:|---:|---|---|---:|",
+            "| matcher | features | PR@3px | matches | LO-RANSAC AUC @1/3/5px | DLT AUC @1/3/5px "
+            "| layers |",
+            "|---|---|---:|---:|---|---|---:|",
         ]
         for label, m in rows.items():
             aucs = [
@@ -364,8 +445,8 @@ def homography_table(report: dict) -> list[str]:
             ]
             layers = "–" if m["layers"] is None else f"{m['layers']:.2f} / {m['n_layers']}"
             lines.append(
-                f"| {label} | {_f(m['precision'])} | {_f(m['matches'])} | {aucs[0]} | {aucs[1]} "
-                f"| {layers} |"
+                f"| {label} | {_features(m)} | {_f(m['precision'])} | {_f(m['matches'])} "
+                f"| {aucs[0]} | {aucs[1]} | {layers} |"
             )
     return lines
 
@@ -379,9 +460,9 @@ def pose_table(report: dict) -> list[str]:
             "",
             f"**{condition}** (image 1 by {condition})",
             "",
-            "| matcher | RANSAC AUC @5/10/20° | LO-RANSAC AUC @5/10/20° | LO-RANSAC AUC@10° by "
-            f"overlap {bins} | precision | matches | layers | ms/pair |",
-            "|---|---|---|---|---:|---:|---:|---:|",
+            "| matcher | features | RANSAC AUC @5/10/20° | LO-RANSAC AUC @5/10/20° | LO-RANSAC "
+            f"AUC@10° by overlap {bins} | precision | matches | layers | ms/pair |",
+            "|---|---|---|---|---|---:|---:|---:|---:|",
         ]
         for label, m in rows.items():
             aucs = [
@@ -394,40 +475,45 @@ def pose_table(report: dict) -> list[str]:
             )
             layers = "–" if m["layers"] is None else f"{m['layers']:.2f}"
             lines.append(
-                f"| {label} | {aucs[0]} | {aucs[1]} | {by_bin} | {_f(m['precision'])} | "
+                f"| {label} | {_features(m)} | {aucs[0]} | {aucs[1]} | {by_bin} | "
+                f"{_f(m['precision'])} | "
                 f"{_f(m['matches'])} | {layers} | {_f(m['ms_per_pair'])} |"
             )
     return lines
 
 
 def localization_summary(report: dict) -> dict:
-    """Per matcher: recall (mean over scenes) per condition and threshold, and pairs/s."""
+    """Per entry: recall (mean over scenes) per condition and threshold, and pairs/s."""
     out = {}
-    for matcher in MATCHERS:
-        runs = [report["runs"][f"{s}/{matcher}"] for s in report["seeds"]]
-        out[matcher] = {
+    for extractor, _, label in report["entries"]:
+        runs = [report["runs"][f"{s}/{label}"] for s in report["seeds"]]
+        out[label] = {
             condition: np.mean([r["recall"][condition] for r in runs], 0).tolist()
             for condition in ("day", "night")
         }
-        out[matcher]["pairs_per_second"] = float(
+        out[label]["extractor"] = extractor
+        out[label]["pairs_per_second"] = float(
             sum(r["matching_pairs"] for r in runs) / sum(r["matching_seconds"] for r in runs)
         )
         seeds = report["seeds"]
-        out[matcher]["by_seed"] = {str(s): r["recall"] for s, r in zip(seeds, runs, strict=True)}
+        out[label]["by_seed"] = {str(s): r["recall"] for s, r in zip(seeds, runs, strict=True)}
     return out
 
 
 def localization_table(report: dict) -> list[str]:
     lines = [
         "",
-        "| matcher | day (0.25 m, 2°) / (0.5 m, 5°) / (5 m, 10°) | night, same | "
+        "| matcher | features | day (0.25 m, 2°) / (0.5 m, 5°) / (5 m, 10°) | night, same | "
         "pairs/s | night (0.25 m, 2°) per scene |",
-        "|---|---|---|---:|---|",
+        "|---|---|---|---|---:|---|",
     ]
     for matcher, m in localization_summary(report).items():
         day, night = (" / ".join(_f(v) for v in m[c]) for c in ("day", "night"))
         per_seed = ", ".join(f"{_f(r['night'][0])}" for r in m["by_seed"].values())
-        lines.append(f"| {matcher} | {day} | {night} | {_f(m['pairs_per_second'])} | {per_seed} |")
+        lines.append(
+            f"| {matcher} | {_features(m)} | {day} | {night} | {_f(m['pairs_per_second'])} "
+            f"| {per_seed} |"
+        )
     return lines
 
 
@@ -613,9 +699,15 @@ TITLE = "# Benchmarks: the current figures"
 MARKERS = ("<!-- paper-benchmark:start -->", "<!-- paper-benchmark:end -->")
 NOT_COMPARABLE = (
     "The paper's numbers are on SuperPoint features and real data (HPatches, MegaDepth, Aachen) "
-    "with 9 layers trained on millions of pairs; ours are SIFT, 5 layers trained on a CPU "
-    "budget, and synthetic or held-out photo data: they orient, they are not comparable figure "
-    "for figure."
+    "with 9 layers trained on millions of pairs; our lightglue and mambaglue are SIFT, 5 layers "
+    "trained here on a CPU budget, and the data are synthetic or held-out photos: they orient, "
+    "they are not comparable figure for figure."
+)
+RELEASED_NOTE = (
+    "Rows marked (released) are LightGlue's released weights (cvg/LightGlue: 9 layers, trained "
+    "on MegaDepth for ALIKED aliked-n16 or DISK) run by our model code on those features; "
+    "nothing of them was trained here. Every matcher gets the features of its own extractor "
+    "(the features column), at the same keypoint budget."
 )
 
 
@@ -649,6 +741,8 @@ def report_markdown(results: dict, meta: dict, images: list[Path], output: Path)
         header,
         "",
         NOT_COMPARABLE,
+        "",
+        RELEASED_NOTE,
     ]
     section_dates = meta["section_dates"]
     if "homography" in results:
@@ -659,7 +753,9 @@ def report_markdown(results: dict, meta: dict, images: list[Path], output: Path)
             "",
             f"Data: {r['num_pairs']} pairs per condition, `eval.homography`'s held-out draw "
             f"(seed {r['seed']}) of {r['photos']['textured_photos']} textured validation photos, "
-            f"at most {r['max_keypoints']} SIFT keypoints; LO-RANSAC (pycolmap, threshold "
+            f"at most {r['max_keypoints']} keypoints of each row's extractor, every extractor on "
+            "the same photos and seed (a pair is redrawn while it has too few true matches for "
+            "that extractor, so a rare pair differs); LO-RANSAC (pycolmap, threshold "
             f"{r['ransac_th']:g} px, AUC the mean of {r['ransac_seeds']} seeds) and DLT; learned "
             "presets with the exit test and pruning (their defaults) and at full depth. Metrics as "
             f"[homography.md](homography.md). Computed {section_dates['homography']}.",
@@ -677,7 +773,8 @@ def report_markdown(results: dict, meta: dict, images: list[Path], output: Path)
             f"Data: {r['num_pairs']} pairs from scenes {c['scene_seeds']} "
             f"({c['pairs_per_bin']} per scene and overlap bin {c['bins']}, pairs per bin "
             f"{r['pairs_per_bin']}), {c['image_size'][0]}x{c['image_size'][1]} px, at most "
-            f"{c['max_keypoints']} SIFT keypoints; image 0 by day, image 1 by day or by night "
+            f"{c['max_keypoints']} keypoints of each row's extractor (the same rendered images "
+            "for all); image 0 by day, image 1 by day or by night "
             "(same geometry). Essential matrix by OpenCV RANSAC and pycolmap LO-RANSAC "
             f"(threshold {c['ransac_th']:g} px, AUC the mean of {c['ransac_seeds']} seeds); "
             "precision from the rendered depth at 3 px; ms/pair is the matcher alone. "
@@ -693,7 +790,7 @@ def report_markdown(results: dict, meta: dict, images: list[Path], output: Path)
             "### Table III: localization (the Aachen flow on synthetic scenes)",
             "",
             f"Data: `pipelines.aachen` on the synthetic scenes of seeds {r['seeds']} with "
-            f"{_scene_words(r['options'])}, SIFT; recall in % as the "
+            f"{_scene_words(r['options'])}, each row with its extractor; recall in % as the "
             "mean over the scenes, at the project's thresholds (Aachen's (5 m, 10°), not the "
             "paper's printed (1 m, 10°)); pairs/s = database and query pairs matched over the "
             "seconds of both matching steps; the Aachen runs took "

@@ -5,8 +5,11 @@
 Pairs are made by the training code (`train.data.homography_pair`) from the VALIDATION photos
 of the training conf only, with a seed that neither the training nor the validation pairs use,
 in two conditions: `day` (photometric changes, no night look) and `night` (image 1 always gets
-the night-like darkening and colour cast). Features are the pipeline's `sift`, cached in HDF5
-under the conf's cache dir and keyed by the pair conf, so a rerun only matches.
+the night-like darkening and colour cast). Features are the pipeline's preset `--extractor`
+(`sift` by default; `aliked`, `disk` for LightGlue's released weights), cached in HDF5 under the
+conf's cache dir and keyed by the pair conf and the extractor's conf, so a rerun only matches.
+Every extractor draws from the same textured photos with the same seed; a pair is redrawn while
+it has too few ground-truth matches for that extractor, so rare pairs differ between them.
 
 Every matcher runs as `match_features` runs it: its preset from `matching.confs`, the class from
 the registry, the pair as hloc's flat dict. Learned presets also run at full depth (no exit
@@ -33,16 +36,19 @@ import torch
 from tqdm import tqdm
 
 from .. import io, matching
-from ..extraction import confs as extraction_confs
 from ..geometry import corner_error, estimate_homography, warp_points
 from ..matchers import get_matcher
 from ..presets import CONFIG_DIR, merge
 from ..train.data import (
+    DEFAULT_EXTRACTOR,
+    DataExtractor,
     PhotoCache,
     discover_photos,
+    extractor_of,
+    extractor_tag,
     homography_pair,
-    sift_extractor,
     textured_photos,
+    without_extractor,
 )
 from ..train.trainer import load_conf
 
@@ -58,18 +64,22 @@ FULL_DEPTH = {"depth_confidence": -1, "width_confidence": -1}
 FULL_DEPTH_SUFFIX = " (full depth)"
 BOOTSTRAP_SAMPLES = 2000
 MARKERS = ("<!-- homography-results:start -->", "<!-- homography-results:end -->")
-FEATURE_KEYS = ("keypoints", "descriptors", "scores", "scales", "oris")
+FEATURE_KEYS = ("keypoints", "descriptors", "scores", "scales", "oris")  # scales, oris: SIFT
 
 
 # ---------------------------------------------------------------------------------------------
 # Held-out pairs, cached
 # ---------------------------------------------------------------------------------------------
 def pair_conf(
-    train_conf: dict, condition: str, max_keypoints: int, photo_dirs: list[str] | None = None
+    train_conf: dict,
+    condition: str,
+    max_keypoints: int,
+    photo_dirs: list[str] | None = None,
+    extractor: str = DEFAULT_EXTRACTOR,
 ) -> dict:
-    """The training conf's homography data conf, for one evaluation condition. Held-out pairs
-    are drawn on geometric matches alone (no orientation check): how training labels are made
-    never changes the benchmark."""
+    """The training conf's homography data conf, for one evaluation condition and extractor
+    preset. Held-out pairs are drawn on geometric matches alone (no orientation check): how
+    training labels are made never changes the benchmark."""
     if condition not in CONDITIONS:
         raise ValueError(f"Unknown condition {condition!r}; known: {sorted(CONDITIONS)}")
     conf = {
@@ -79,17 +89,19 @@ def pair_conf(
     }
     conf["max_keypoints"] = max_keypoints
     conf["night_probabilities"] = list(CONDITIONS[condition])
+    conf["extractor"] = extractor
     if photo_dirs is not None:
         conf["photo_dirs"] = [str(d) for d in photo_dirs]
     return conf
 
 
 def cache_path(cache_dir: Path, conf: dict, seed: int, condition: str) -> Path:
-    """Named by everything the pairs depend on (pair conf, seed, extractor conf)."""
-    extractor = extraction_confs["sift"]["model"]
-    identity = repr((sorted(conf.items()), seed, sorted(extractor.items())))
+    """Named by everything the pairs depend on (pair conf, seed, extractor conf); a learned
+    extractor's name is in the file name too."""
+    rest, extractor = without_extractor(conf)
+    identity = repr((sorted(rest.items()), seed, sorted(extractor.items())))
     digest = hashlib.md5(identity.encode()).hexdigest()[:8]
-    return Path(cache_dir) / f"homography-eval-{condition}-{digest}.h5"
+    return Path(cache_dir) / f"homography-eval-{extractor_tag(conf)}{condition}-{digest}.h5"
 
 
 def build_pairs(path: Path, conf: dict, seed: int, num_pairs: int) -> dict:
@@ -100,11 +112,11 @@ def build_pairs(path: Path, conf: dict, seed: int, num_pairs: int) -> dict:
         done = {int(k) for k in f if f[k].attrs.get("complete", False)}
         todo = [i for i in range(num_pairs) if i not in done]
         if todo:
-            extractor = sift_extractor()
+            extractor = DataExtractor(extractor_of(conf))
             photos = PhotoCache(
                 discover_photos(conf["photo_dirs"], "val", conf["val_percent"]), conf["max_side"]
             )
-            photos.usable = textured_photos(photos, extractor, conf["min_photo_keypoints"])
+            photos.usable = textured_photos(photos, conf["min_photo_keypoints"])
             if not photos.usable:
                 raise ValueError(
                     f"None of the {len(photos.paths)} validation photos under "
@@ -127,10 +139,11 @@ def held_out_pairs(
     max_keypoints: int = 1024,
     photo_dirs: list[str] | None = None,
     cache_dir: Path | None = None,
+    extractor: str = DEFAULT_EXTRACTOR,
 ) -> tuple[dict, list[tuple[dict, dict, np.ndarray]], dict]:
-    """One condition's pairs of a draw, built into the cache on first use: their data conf, the
-    pairs, and what `build_pairs` says of the photos."""
-    data_conf = pair_conf(conf, condition, max_keypoints, photo_dirs)
+    """One condition's pairs of a draw with `extractor`'s features, built into the cache on
+    first use: their data conf, the pairs, and what `build_pairs` says of the photos."""
+    data_conf = pair_conf(conf, condition, max_keypoints, photo_dirs, extractor)
     cache_dir = Path(conf["cache_dir"] if cache_dir is None else cache_dir)
     path = cache_path(cache_dir, data_conf, seed, condition)
     photos = build_pairs(path, data_conf, seed, num_pairs)
@@ -162,7 +175,7 @@ def _write_pair(f: h5py.File, index: int, feats: list[dict], extra: dict) -> Non
         del f[key]
     group = f.create_group(key)
     for j, feat in enumerate(feats):
-        for name in FEATURE_KEYS:
+        for name in (k for k in FEATURE_KEYS if k in feat):  # learned: no scales, oris
             if name == "descriptors":  # D x N float16, as extraction stores them
                 value = np.ascontiguousarray(feat[name].T).astype(np.float16)
             else:
@@ -172,6 +185,16 @@ def _write_pair(f: h5py.File, index: int, feats: list[dict], extra: dict) -> Non
     group.create_dataset("image_size", data=np.asarray(extra["image_size"], np.int64))
     group.attrs["complete"] = True
     f.flush()
+
+
+def read_features(group: h5py.Group, suffix: str) -> dict[str, np.ndarray]:
+    """The features stored in `group` as `<key><suffix>`, float32, those of FEATURE_KEYS that
+    are there (SIFT's scales and oris; learned extractors have neither)."""
+    return {
+        k: group[f"{k}{suffix}"][()].astype(np.float32)
+        for k in FEATURE_KEYS
+        if f"{k}{suffix}" in group
+    }
 
 
 def load_pairs(path: Path, num_pairs: int) -> list[tuple[dict, dict, np.ndarray]]:
@@ -184,7 +207,7 @@ def load_pairs(path: Path, num_pairs: int) -> list[tuple[dict, dict, np.ndarray]
             size = group["image_size"][()]
             feats = []
             for j in (0, 1):
-                feat = {k: group[f"{k}{j}"][()].astype(np.float32) for k in FEATURE_KEYS}
+                feat = read_features(group, str(j))
                 feat["image_size"] = size
                 feats.append(feat)
             pairs.append((feats[0], feats[1], group["H_1from0"][()]))
@@ -489,7 +512,8 @@ def markdown_tables(report: dict) -> str:
         f"{report['num_pairs']} pairs per condition from {report['photos']['textured_photos']} "
         f"textured validation photos (of {report['photos']['val_photos']} in the val split), "
         f"{report['image_size'][0]}x{report['image_size'][1]} px, at most "
-        f"{report['max_keypoints']} SIFT keypoints, seed {report['seed']}, "
+        f"{report['max_keypoints']} {report.get('extractor', DEFAULT_EXTRACTOR)} keypoints, "
+        f"seed {report['seed']}, "
         f"{robust} threshold {report['ransac_th']:g} px, its AUC the mean over "
         f"{report['ransac_seeds']} seeds of its sampling, device {report['device']}.",
     ]
@@ -596,8 +620,10 @@ def evaluate(
     random_weights: bool = False,
     full_depth: bool = True,
     command: str = "",
+    extractor: str = DEFAULT_EXTRACTOR,
 ) -> Path:
-    """Evaluate `matchers` (preset names) on both conditions; writes the tables into `output`
+    """Evaluate `matchers` (preset names) on both conditions with the features of `extractor`
+    (a learned matcher must have weights for them); writes the tables into `output`
     (markdown, between markers) and every number into `output` with suffix .json."""
     if estimator not in ("pycolmap", "opencv"):
         raise ValueError(f"Unknown robust estimator {estimator!r} (pycolmap | opencv)")
@@ -605,6 +631,9 @@ def evaluate(
         raise ValueError(f"num_pairs must be positive, got {num_pairs}")
     if ransac_seeds < 1:
         raise ValueError(f"ransac_seeds must be positive, got {ransac_seeds}")
+    for name in matchers:  # before any work: weights for other features would match badly
+        matcher_conf(name)  # an unknown preset is named with the known ones
+        matching.check_features(name, extractor)
     conf = load_conf(train_conf)
     seed = conf["seed"] + SEED_OFFSET if seed is None else seed
     cache_dir = Path(conf["cache_dir"] if cache_dir is None else cache_dir)
@@ -612,7 +641,7 @@ def evaluate(
     results, exit_test, photos = {}, {}, {}
     for condition in CONDITIONS:
         _, pairs, photos = held_out_pairs(
-            conf, condition, seed, num_pairs, max_keypoints, photo_dirs, cache_dir
+            conf, condition, seed, num_pairs, max_keypoints, photo_dirs, cache_dir, extractor
         )
         results[condition], exit_test[condition], records = {}, {}, {}
         for label, variant_conf in variants:
@@ -630,6 +659,7 @@ def evaluate(
         "command": command,
         "num_pairs": num_pairs,
         "max_keypoints": max_keypoints,
+        "extractor": extractor,
         "image_size": list(conf["data"]["homography"]["image_size"]),
         "photos": photos,
         "photo_dirs": [str(d) for d in (photo_dirs or conf["data"]["homography"]["photo_dirs"])],
@@ -661,6 +691,11 @@ def main(argv: list[str] | None = None) -> Path:
         "--matchers",
         default="nn-ratio,lightglue,mambaglue",
         help="comma-separated matcher presets (configs/matchers/)",
+    )
+    parser.add_argument(
+        "--extractor",
+        default=DEFAULT_EXTRACTOR,
+        help="extractor preset (configs/extractors/) whose features the matchers get",
     )
     parser.add_argument("--num_pairs", type=int, default=200, help="pairs per condition")
     parser.add_argument("--max_keypoints", type=int, default=1024)
@@ -731,6 +766,7 @@ def main(argv: list[str] | None = None) -> Path:
         random_weights=args.random_weights,
         full_depth=args.full_depth,
         command=shlex.join(["python", "-m", "mambaglue_loc.eval.homography", *raw]),
+        extractor=args.extractor,
     )
 
 

@@ -7,7 +7,9 @@ nor the Aachen benchmark scenes use), with ground-truth poses and depth from the
 MegaDepth-1500 does, pairs are drawn in bins of visual overlap (covisibility: the share of one
 image's pixels that the depth maps show in the other, the smaller of both directions), the same
 number per bin. Image 0 is always a day view; image 1 is rendered twice, by day (`day`) and by
-night (`night`), so both conditions share their geometry. Features are the pipeline's `sift`.
+night (`night`), so both conditions share their geometry. Features are those of the pipeline's
+preset named by the conf's `extractor` (`sift` when absent; `--extractor`); the rendering does
+not depend on it, so every extractor sees the same images.
 
 Per pair and matcher: the essential matrix by OpenCV's RANSAC and by pycolmap's LO-RANSAC
 (`pycolmap.estimate_essential_matrix`, the family of PoseLib's that the paper uses), the pose
@@ -33,9 +35,8 @@ import cv2
 import numpy as np
 from tqdm import tqdm
 
-from .. import io
-from ..extraction import confs as extraction_confs
-from ..train.data import extract, sift_extractor
+from .. import io, matching
+from ..train.data import DataExtractor, extract, extractor_of, extractor_tag, without_extractor
 from ..train.ground_truth import _project_with_depth
 from . import homography as ev
 
@@ -197,12 +198,14 @@ def summarize(records: list[dict]) -> dict:
 # Pairs, rendered once and cached
 # ---------------------------------------------------------------------------------------------
 def cache_path(cache_dir: Path, conf: dict) -> Path:
-    """Named by the pair conf (not the estimator's) and the extractor conf."""
+    """Named by the pair conf (not the estimator's) and the extractor conf; a learned
+    extractor's name is in the file name too."""
     keys = ("scene_seeds", "bins", "pairs_per_bin", "image_size", "focal", "max_keypoints")
     identity = repr(
         ([conf[k] for k in keys], conf["offset"], conf["max_angle"], conf["seed"]),
-    ) + repr(sorted(extraction_confs["sift"]["model"].items()))
-    return Path(cache_dir) / f"pose-eval-{hashlib.md5(identity.encode()).hexdigest()[:8]}.h5"
+    ) + repr(sorted(without_extractor(conf)[1].items()))
+    digest = hashlib.md5(identity.encode()).hexdigest()[:8]
+    return Path(cache_dir) / f"pose-eval-{extractor_tag(conf)}{digest}.h5"
 
 
 def _sample_scene_pairs(scene, conf: dict, rng: np.random.Generator) -> list[dict]:
@@ -248,7 +251,7 @@ def build_pairs(path: Path, conf: dict) -> None:
     path.parent.mkdir(parents=True, exist_ok=True)
     w, h = conf["image_size"]
     K = synthetic.intrinsics(w, h, conf["focal"])
-    extractor = sift_extractor()
+    extractor = DataExtractor(extractor_of(conf))
     with io.open_h5(path, "a") as f:
         for scene_seed in conf["scene_seeds"]:
             key = str(scene_seed)
@@ -269,7 +272,7 @@ def build_pairs(path: Path, conf: dict) -> None:
                 g = group.create_group(str(i))
                 for name, image in (("0", image0), ("day", day), ("night", night)):
                     feats = extract(extractor, image, conf["max_keypoints"])
-                    for k in FEATURE_KEYS:
+                    for k in (k for k in FEATURE_KEYS if k in feats):  # learned: no scales
                         value = feats[k].astype(np.float32)
                         if k == "descriptors":  # D x N float16, as extraction stores them
                             value = np.ascontiguousarray(value.T).astype(np.float16)
@@ -296,7 +299,7 @@ def load_pairs(path: Path, conf: dict) -> list[dict]:
                 g = group[i]
                 pair = {k: g[k][()] for k in ("depth0", "depth1", "K", "T_1from0")}
                 for name, out in (("0", "feats0"), ("day", "day"), ("night", "night")):
-                    feat = {k: g[f"{k}{name}"][()].astype(np.float32) for k in FEATURE_KEYS}
+                    feat = ev.read_features(g, name)
                     feat["image_size"] = size
                     pair[out] = feat
                 pair.update(
@@ -364,9 +367,15 @@ def evaluate(
     cache_dir: Path = Path("runs/cache"),
     full_depth: bool = False,
     command: str = "",
+    extractor: str | None = None,
 ) -> Path:
-    """Evaluate matcher presets on the rendered pairs; writes every number to `output` (JSON)."""
+    """Evaluate matcher presets on the rendered pairs with the features of `extractor` (the
+    conf's when None); writes every number to `output` (JSON)."""
     conf = dict(confs[conf]) if isinstance(conf, str) else dict(conf)
+    if extractor is not None:
+        conf["extractor"] = extractor
+    for name in matchers:  # before any rendering: weights for other features match badly
+        matching.check_features(name, extractor_of(conf))
     pairs = pose_pairs(conf, cache_dir)
     results = evaluate_matchers(ev.matcher_variants(matchers, full_depth=full_depth), pairs, conf)
     report = {
@@ -384,6 +393,7 @@ def main(argv: list[str] | None = None) -> Path:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--matchers", default="nn-mutual,nn-ratio,lightglue,mambaglue")
     parser.add_argument("--conf", choices=sorted(confs), default="default")
+    parser.add_argument("--extractor", default="sift", help="extractor preset of the features")
     parser.add_argument("--output", type=Path, default=Path("runs/pose.json"))
     parser.add_argument("--cache_dir", type=Path, default=Path("runs/cache"))
     parser.add_argument("--full_depth", action="store_true", help="also learned at full depth")
@@ -397,6 +407,7 @@ def main(argv: list[str] | None = None) -> Path:
         args.cache_dir,
         args.full_depth,
         shlex.join(["python", "-m", "mambaglue_loc.eval.pose", *raw]),
+        args.extractor,
     )
 
 

@@ -2,8 +2,9 @@
 
 Every pair is a pure function of (dataset conf, seed, index), so a cache can be rebuilt, two
 models can be trained on exactly the same pairs, and an interrupted build resumes where it
-stopped. Features come from the project's own `sift` extractor with the pipeline's conf, so
-the weights fit what users extract.
+stopped. Features come from the pipeline's extractor preset named by the data conf's
+`extractor` (configs/extractors; `sift` when absent), with the pipeline's conf, so the weights
+fit what users extract.
 
 - `homography`: photos from Debian's wallpaper packages (see `docs/model_card.md`), split into
   train/val by file name so that the two splits share no photo; two random homographies of a
@@ -26,15 +27,18 @@ import numpy as np
 import torch
 from tqdm import tqdm
 
+from ..extraction import build_extractor
 from ..extraction import confs as extraction_confs
-from ..extractors import SIFT
+from ..extractors import EXTRACTORS
 from ..io import open_h5
 from .ground_truth import matches_from_depth, matches_from_homography
 
 logger = logging.getLogger(__name__)
 
 PHOTO_SUFFIXES = (".jpg", ".jpeg", ".png")
-FEATURE_KEYS = ("keypoints", "descriptors", "scales", "oris")
+FEATURE_KEYS = ("keypoints", "descriptors", "scales", "oris")  # scales, oris: SIFT only
+DEFAULT_EXTRACTOR = "sift"
+TEXTURE_EXTRACTOR = "sift"  # judges the photos' texture whatever the pairs' extractor
 
 
 def discover_photos(dirs: tuple[str, ...] | list[str], split: str, val_percent: int) -> list[Path]:
@@ -64,15 +68,58 @@ def discover_photos(dirs: tuple[str, ...] | list[str], split: str, val_percent: 
     return photos
 
 
-def sift_extractor() -> SIFT:
-    """The pipeline's `sift` preset; the keypoint budget is the training conf's."""
-    return SIFT(extraction_confs["sift"]["model"])
+class DataExtractor:
+    """The extractor preset `name` (configs/extractors) at any keypoint budget, fed grayscale or
+    RGB as its class takes. One instance per budget: a learned network fixes its budget when
+    built (kornia's ALIKED), and the texture check and the pairs ask for different ones."""
+
+    def __init__(self, name: str = DEFAULT_EXTRACTOR):
+        self.name, self.model_conf = name, extractor_model(name)
+        cls = EXTRACTORS[self.model_conf["name"]]
+        self.grayscale, self.features = cls.grayscale, cls.features
+        self._by_budget: dict = {}
+
+    def __call__(self, image_rgb: np.ndarray, max_keypoints: int) -> dict[str, np.ndarray]:
+        """Features of an RGB uint8 image with at most `max_keypoints` keypoints, in its pixels
+        (no resizing: the pairs are smaller than every preset's `resize_max`)."""
+        if max_keypoints not in self._by_budget:
+            model = {**self.model_conf, "max_keypoints": max_keypoints}
+            self._by_budget[max_keypoints] = build_extractor({"model": model})
+        image = cv2.cvtColor(image_rgb, cv2.COLOR_RGB2GRAY) if self.grayscale else image_rgb
+        return self._by_budget[max_keypoints](image)
 
 
-def extract(extractor: SIFT, image_rgb: np.ndarray, max_keypoints: int) -> dict[str, np.ndarray]:
-    gray = cv2.cvtColor(image_rgb, cv2.COLOR_RGB2GRAY)
-    extractor.conf["max_keypoints"] = max_keypoints
-    return extractor(gray)
+def extractor_of(conf: dict) -> str:
+    """The extractor preset of a data conf (`sift` when it names none)."""
+    return conf.get("extractor", DEFAULT_EXTRACTOR)
+
+
+def without_extractor(conf: dict) -> tuple[dict, dict]:
+    """A data conf without its `extractor` key, and that extractor's preset model conf: the
+    two halves a cache name is made of, so a cache is named by the extractor's conf."""
+    return {k: v for k, v in conf.items() if k != "extractor"}, extractor_model(extractor_of(conf))
+
+
+def extractor_model(name: str) -> dict:
+    """A copy of the model conf of the extractor preset `name`; an unknown name is a ValueError
+    listing the presets."""
+    if name not in extraction_confs:
+        raise ValueError(f"Unknown extractor preset {name!r}; known: {sorted(extraction_confs)}")
+    return dict(extraction_confs[name]["model"])
+
+
+def extractor_tag(conf: dict) -> str:
+    """`<extractor>-` in a cache's file name for a learned extractor, nothing for SIFT (its
+    caches were named before the key existed and keep their names)."""
+    name = extractor_of(conf)
+    return "" if name == DEFAULT_EXTRACTOR else f"{name}-"
+
+
+def extract(
+    extractor: DataExtractor, image_rgb: np.ndarray, max_keypoints: int
+) -> dict[str, np.ndarray]:
+    """`extractor`'s features of an RGB image, at most `max_keypoints`."""
+    return extractor(image_rgb, max_keypoints)
 
 
 # ---------------------------------------------------------------------------------------------
@@ -151,8 +198,10 @@ class PhotoCache:
         return self._images[i]
 
 
-def textured_photos(photos: PhotoCache, extractor: SIFT, min_keypoints: int) -> list[int]:
-    """Indices of photos with enough texture for SIFT (many wallpapers are smooth art)."""
+def textured_photos(photos: PhotoCache, min_keypoints: int) -> list[int]:
+    """Indices of photos with enough texture for SIFT (many wallpapers are smooth art), judged
+    by SIFT whatever the pairs' extractor, so that every extractor draws from the same photos."""
+    extractor = DataExtractor(TEXTURE_EXTRACTOR)
     keep = []
     for i in tqdm(range(len(photos.paths)), desc="photo texture check"):
         small = cv2.resize(photos[i], (640, 480), interpolation=cv2.INTER_AREA)
@@ -161,7 +210,9 @@ def textured_photos(photos: PhotoCache, extractor: SIFT, min_keypoints: int) -> 
     return keep
 
 
-def homography_pair(photos: PhotoCache, index: int, seed: int, conf: dict, extractor: SIFT):
+def homography_pair(
+    photos: PhotoCache, index: int, seed: int, conf: dict, extractor: DataExtractor
+):
     """Resamples (with the same generator) until both images have enough matches."""
     rng = np.random.default_rng([seed, index])
     return _with_enough_matches(lambda: _homography_pair(photos, rng, conf, extractor), conf, 20)
@@ -177,7 +228,9 @@ def _with_enough_matches(draw, conf: dict, tries: int):
     return pair
 
 
-def _homography_pair(photos: PhotoCache, rng: np.random.Generator, conf: dict, extractor: SIFT):
+def _homography_pair(
+    photos: PhotoCache, rng: np.random.Generator, conf: dict, extractor: DataExtractor
+):
     photo = photos[photos.usable[int(rng.integers(len(photos.usable)))]]
     size = tuple(conf["image_size"])
     H0 = sample_homography(photo.shape[1::-1], size, rng, conf)
@@ -208,8 +261,8 @@ def homography_labels(
         size,
         conf["positive_threshold"],
         conf["negative_threshold"],
-        feats0["oris"],
-        feats1["oris"],
+        feats0.get("oris"),  # None without orientations (learned features)
+        feats1.get("oris"),
         conf.get("max_orientation_error"),
     )
 
@@ -217,7 +270,7 @@ def homography_labels(
 # ---------------------------------------------------------------------------------------------
 # Rendered scene pairs
 # ---------------------------------------------------------------------------------------------
-def scene_pair(scenes: dict, index: int, seed: int, conf: dict, extractor: SIFT):
+def scene_pair(scenes: dict, index: int, seed: int, conf: dict, extractor: DataExtractor):
     """Two nearby views of scene number index // pairs_per_scene (cycling through the seeds);
     resampled (same generator) until they share enough matches."""
     from .. import synthetic
@@ -233,7 +286,7 @@ def scene_pair(scenes: dict, index: int, seed: int, conf: dict, extractor: SIFT)
     )
 
 
-def _scene_pair(scene, rng: np.random.Generator, conf: dict, extractor: SIFT):
+def _scene_pair(scene, rng: np.random.Generator, conf: dict, extractor: DataExtractor):
     from .. import synthetic
 
     w, h = conf["image_size"]
@@ -259,8 +312,8 @@ def _scene_pair(scene, rng: np.random.Generator, conf: dict, extractor: SIFT):
         T_1from0,
         conf["positive_threshold"],
         conf["negative_threshold"],
-        feats[0]["oris"],
-        feats[1]["oris"],
+        feats[0].get("oris"),
+        feats[1].get("oris"),
         conf.get("max_orientation_error"),
     )
     return feats, gt0, gt1, {"T_1from0": T_1from0, "K": K, "image_size": np.array((w, h))}
@@ -294,12 +347,12 @@ def build_cache(
     todo = [i for i in range(shard, num_pairs, num_shards) if i not in done]
     if not todo:
         return path
-    extractor = sift_extractor()
+    extractor = DataExtractor(extractor_of(conf))
     if kind == "homography":
         photos = PhotoCache(
             discover_photos(conf["photo_dirs"], split, conf["val_percent"]), conf["max_side"]
         )
-        photos.usable = textured_photos(photos, extractor, conf["min_photo_keypoints"])
+        photos.usable = textured_photos(photos, conf["min_photo_keypoints"])
         logger.info("%d of %d %s photos have texture", len(photos.usable), len(photos.paths), split)
 
         def make(i):
@@ -320,7 +373,7 @@ def build_cache(
                 del f[key]
             group = f.create_group(key)
             for j, feat in enumerate(feats):
-                for name in FEATURE_KEYS:
+                for name in (k for k in FEATURE_KEYS if k in feat):  # no scales/oris: learned
                     dtype = np.float16 if name == "descriptors" else np.float32
                     group.create_dataset(f"{name}{j}", data=feat[name].astype(dtype))
             group.create_dataset("gt_matches0", data=gt0.astype(np.int16))
@@ -363,7 +416,7 @@ class CachedPairs(torch.utils.data.Dataset):
             if pad < 0:
                 raise ValueError(f"{self.paths[shard]}:{key} has {n} > max_keypoints")
             image = {}
-            for name in FEATURE_KEYS:
+            for name in (k for k in FEATURE_KEYS if f"{k}{j}" in group):
                 value = torch.from_numpy(group[f"{name}{j}"][()].astype(np.float32))
                 image[name] = torch.cat([value, value.new_zeros((pad, *value.shape[1:]))])
             image["mask"] = torch.arange(self.max_keypoints) < n
@@ -378,10 +431,18 @@ class CachedPairs(torch.utils.data.Dataset):
 
 def cache_base(conf: dict, kind: str, split: str) -> Path:
     """A cache's name before sharding: named by its data conf, so changing the conf never
-    reuses stale pairs (the pair counts are left out: pair i does not depend on them)."""
-    identity = {k: v for k, v in conf["data"][kind].items() if not k.endswith("_pairs")}
-    digest = hashlib.md5(repr((sorted(identity.items()), conf["seed"])).encode()).hexdigest()[:8]
-    return Path(conf["cache_dir"]) / f"{kind}-{split}-{digest}.h5"
+    reuses stale pairs (the pair counts are left out: pair i does not depend on them), and by
+    its extractor's conf unless that is SIFT (whose caches were named before the key existed,
+    and keep their names)."""
+    data = conf["data"][kind]
+    identity, extractor = without_extractor(
+        {k: v for k, v in data.items() if not k.endswith("_pairs")}
+    )
+    key: tuple = (sorted(identity.items()), conf["seed"])
+    if extractor_tag(data):
+        key = (*key, sorted(extractor.items()))
+    digest = hashlib.md5(repr(key).encode()).hexdigest()[:8]
+    return Path(conf["cache_dir"]) / f"{kind}-{extractor_tag(data)}{split}-{digest}.h5"
 
 
 def cache_paths(conf: dict, kind: str, split: str) -> list[Path]:
