@@ -704,8 +704,9 @@ NOT_COMPARABLE = (
     "they are not comparable figure for figure."
 )
 RELEASED_NOTE = (
-    "Rows marked (released) are LightGlue's released weights (cvg/LightGlue: 9 layers, trained "
-    "on MegaDepth for ALIKED aliked-n16 or DISK) run by our model code on those features; "
+    "Rows marked (released) are LightGlue's released weights (cvg/LightGlue: 9 layers of width "
+    "256, trained by LightGlue's authors for ALIKED aliked-n16 or DISK) run by our model code on "
+    "those features; "
     "nothing of them was trained here. Every matcher gets the features of its own extractor "
     "(the features column), at the same keypoint budget."
 )
@@ -736,7 +737,8 @@ def report_markdown(results: dict, meta: dict, images: list[Path], output: Path)
     lines = [
         "Written by `python -m mambaglue_loc.benchmark.paper` (the text between these markers "
         "is rewritten by each run; the shipped weights `mambaglue_sift`, `lightglue_sift`, and "
-        "`lightglue_deep_sift` for the ablation).",
+        "`lightglue_deep_sift` for the ablation, and LightGlue's released `aliked_lightglue` and "
+        "`disk_lightglue`).",
         "",
         header,
         "",
