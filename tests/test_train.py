@@ -395,3 +395,46 @@ def test_hard_pair_mining_keeps_the_highest_scoring_pairs_whole(tmp_path: Path):
         assert copy.read_bytes() == source.read_bytes()
     assert not list((tmp_path / "hard").glob("*.partial"))
     assert not list((tmp_path / "hard").glob(".*.tmp"))  # atomic_output's temporary files
+
+
+def test_mambaglue_aliked_fine_tunes_from_the_released_lightglue(tmp_path: Path):
+    """Issue 49's recipe on a few cached ALIKED pairs: the paper-size MambaGlue starts from the
+    released LightGlue (no network), the distillation term is logged, the loss goes down, and
+    the weights load; pairs of another extractor are refused before anything is written."""
+    torch.set_num_threads(1)
+    photos = write_photos(tmp_path / "photos")
+    overrides = [
+        f"cache_dir={tmp_path / 'cache'}",
+        "cache_shards=1",
+        f"data.homography.photo_dirs=[{photos}]",
+        "data.homography.min_photo_keypoints=50",
+        "data.homography.max_keypoints=48",
+        "data.homography.min_matches=4",
+        "data.homography.train_pairs=2",
+        "data.homography.val_pairs=2",
+        "stages.0.steps=6",
+        "stages.0.warmup=0",
+        "stages.0.lr=0.0003",
+        "validate_every=100",
+        "checkpoint_every=100",
+        "log_every=1",
+        "precision=fp32",
+    ]
+    conf = load_conf(CONFIG_DIR / "train" / "mambaglue_aliked.yaml", overrides)
+    conf = conf | {"stages": conf["stages"][:1]}
+    weights = train(conf, tmp_path / "run")
+    rows = (tmp_path / "run" / "metrics.csv").read_text().splitlines()[1:]
+
+    def values(name: str) -> list[float]:
+        return [float(r.split(",")[4]) for r in rows if f",matching,train,{name}," in r]
+
+    losses = values("loss")
+    assert len(losses) == 6 and losses[-1] < losses[0]  # the same 2 pairs every step
+    assert len(values("distill_nll")) == 6
+    model = MambaGlue(features="aliked", weights=str(weights))
+    assert model.conf["n_layers"] == 9 and model.conf["descriptor_dim"] == 256
+    sift_pairs = conf | {"data": {**conf["data"], "homography": {
+        **conf["data"]["homography"], "extractor": "sift"}}}  # fmt: skip
+    with pytest.raises(ValueError, match="trains on sift pairs .* the model is for aliked"):
+        train(sift_pairs, tmp_path / "refused")
+    assert not (tmp_path / "refused").exists()

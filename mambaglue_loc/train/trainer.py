@@ -25,12 +25,14 @@ import torch
 import yaml
 from tqdm import tqdm
 
+from ..extraction import confs as extraction_confs
+from ..extractors import EXTRACTORS
 from ..geometry import corner_error, estimate_homography
 from ..io import load_torch_file
 from ..models.mambaglue import PRESETS, MambaGlue, filter_matches
 from ..precision import autocast
 from ..presets import CONFIG_DIR, merge
-from .data import CachedPairs, build_caches, cache_paths
+from .data import CachedPairs, build_caches, cache_paths, extractor_of
 from .losses import LOSSES
 
 logger = logging.getLogger(__name__)
@@ -268,6 +270,21 @@ def stage_parameters(model: MambaGlue, stage: dict) -> list[torch.nn.Parameter]:
     return params
 
 
+def check_features(conf: dict) -> None:
+    """Refuse stages whose pairs carry other features than the model's (`model.features`
+    against each stage's `data.<set>.extractor`): all are 128-d, so it would train, on the
+    wrong descriptors."""
+    wanted = conf["model"].get("features", "sift")
+    for stage in conf["stages"]:
+        extractor = extractor_of(stage_data_conf(conf, stage)["data"][stage["data"]])
+        features = EXTRACTORS[extraction_confs[extractor]["model"]["name"]].features
+        if features != wanted:
+            raise ValueError(
+                f"Stage {stage['name']} trains on {extractor} pairs ({features} features), the "
+                f"model is for {wanted}: set data.{stage['data']}.extractor"
+            )
+
+
 def build_teacher(conf: dict, device) -> MambaGlue | None:
     """The frozen teacher of the distillation term (`teacher`: weights of a LightGlue preset,
     e.g. `released:aliked_lightglue`; a stage's `loss_options.distill_weight` weighs it), in
@@ -342,6 +359,7 @@ def train(
     if step == 0 and conf.get("init_weights"):  # fine-tuning: trained weights, not the init
         load_init_weights(model, conf["init_weights"], tuple(conf.get("init_skip", ())))
         logger.info("Starting from the weights %s", conf["init_weights"])
+    check_features(conf)
     teacher = build_teacher(conf, device)
     output.mkdir(parents=True, exist_ok=True)  # only now: a refused run leaves nothing behind
     with open(output / "conf.yaml", "w") as f:
