@@ -126,14 +126,15 @@ TWIN_RECIPES = sorted(
 @pytest.mark.parametrize("recipe", TWIN_RECIPES)
 def test_each_lightglue_recipe_trains_on_its_twins_data_steps_and_seed(recipe: str):
     """The model card's fair comparison: each LightGlue recipe is its MambaGlue twin's, but for
-    the preset and the weights it starts from."""
+    the preset and the weights it starts from: its own, or the same (released) ones."""
     confs = {
         preset: load_conf(CONFIG_DIR / "train" / f"{preset}_{recipe}.yaml")
         for preset in ("mambaglue", "lightglue")
     }
+    starts = {preset: str(conf.pop("init_weights", preset)) for preset, conf in confs.items()}
     for preset, conf in confs.items():
         assert conf["model"].pop("preset") == preset
-        assert preset in str(conf.pop("init_weights", preset))  # its own weights, if any
+        assert preset in starts[preset] or starts["mambaglue"] == starts["lightglue"]
     assert confs["mambaglue"] == confs["lightglue"]
 
 
@@ -420,7 +421,7 @@ def test_mambaglue_aliked_fine_tunes_from_the_released_lightglue(tmp_path: Path)
         "log_every=1",
         "precision=fp32",
     ]
-    conf = load_conf(CONFIG_DIR / "train" / "mambaglue_aliked.yaml", overrides)
+    conf = load_conf(CONFIG_DIR / "train" / "mambaglue_aliked_ft.yaml", overrides)
     conf = conf | {"stages": conf["stages"][:1]}
     weights = train(conf, tmp_path / "run")
     rows = (tmp_path / "run" / "metrics.csv").read_text().splitlines()[1:]

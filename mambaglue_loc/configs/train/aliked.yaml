@@ -1,4 +1,4 @@
-# Shared by mambaglue_aliked.yaml and its fair control lightglue_aliked_ft.yaml: both start from
+# Shared by mambaglue_aliked_ft.yaml and its fair control lightglue_aliked_ft.yaml: both start from
 # LightGlue's released ALIKED weights (MambaGlue through start_from_lightglue: its Mamba branch
 # and deep heads enter at zero), see the same ALIKED pairs, steps and seed, and are pulled
 # towards the released LightGlue's assignment by the same distillation term.
