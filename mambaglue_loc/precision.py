@@ -2,8 +2,9 @@
 
 On CPUs with AMX or AVX-512-BF16, bf16 matrix products run several times faster than fp32
 (measured in docs/latency.md); elsewhere bf16 autocast would be emulated and slow, so it is
-switched off. `auto` on the CPU rounds only attention to bf16 (models/attention.py): autocast
-rounds every layer's output, and PyTorch's fused attention gains nothing from it.
+switched off. `auto` on the CPU rounds only attention, to bf16 or, on CPUs with AVX-512-VNNI but
+not BF16, to int8 (models/attention.py): autocast rounds every layer's output, and PyTorch's fused
+attention gains nothing from it.
 """
 
 from __future__ import annotations
@@ -14,7 +15,7 @@ from pathlib import Path
 
 import torch
 
-from .models.attention import bf16_dot_products
+from .models.attention import native_dot_products
 
 PRECISIONS = ("fp32", "bf16", "fp16", "auto")
 
@@ -31,14 +32,15 @@ def cpu_has_bf16() -> bool:
 def autocast(device: torch.device | str, precision: str) -> contextlib.AbstractContextManager:
     """fp32 | bf16 (autocast: CUDA, or a CPU with native bf16) | fp16 (autocast, CUDA) | auto
     (the matchers' default): fp32 but for what was measured to keep the matches, which so far
-    is attention's dot products in bf16 on a CPU with AVX-512-BF16 (`models/attention.py`; not
-    autocast, which rounds every layer). On CUDA auto is fp32: fp16 there is not measured."""
+    is attention's dot products in bf16 on a CPU with AVX-512-BF16, in int8 on one with
+    AVX-512-VNNI only (`models/attention.py`; not autocast, which rounds every layer). On CUDA
+    auto is fp32: fp16 there is not measured."""
     if precision not in PRECISIONS:
         raise ValueError(f"precision must be one of {PRECISIONS}, got {precision!r}")
     device = torch.device(device)
     if precision == "auto":
         if device.type == "cpu":
-            return bf16_dot_products()
+            return native_dot_products()
         precision = "fp32"
     if precision == "fp16" and device.type == "cuda":
         return torch.autocast("cuda", dtype=torch.float16)

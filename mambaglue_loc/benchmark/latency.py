@@ -224,7 +224,7 @@ def fit_exponent(sizes: list[int], milliseconds: list[float]) -> float | None:
 
 
 PRECISION_NAMES = {
-    "auto": "auto (on the CPU: attention's dot products in bf16)",
+    "auto": "auto (on the CPU: attention's dot products in bf16, or int8 without BF16)",
     "bf16": "bf16 autocast",
     "fp16": "fp16 autocast",
 }

@@ -1,13 +1,15 @@
 """Softmax attention for the model: PyTorch's fused kernel, or, on the CPU within
-`bf16_dot_products()`, the native kernel of `attention_kernel.c`, which takes its dot products
+`native_dot_products()`, the native kernel of `attention_kernel.c`, which takes its dot products
 in bf16 where the CPU has AVX-512-BF16 (2.2x the speed of the fp32 kernel at 2,048
-keypoints, docs/throughput.md).
+keypoints, docs/throughput.md), else in int8 where it has AVX-512-VNNI (2.8x at 2,048 keypoints,
+head size 64; 2.2x at 1,024, 32; docs/latency.md).
 
-A switch, not always on: the kernel rounds q, k, v and the probabilities to bf16, so matches
-move a little. `precision: auto`, the presets' default, turns it on for inference on the CPU
-(`mambaglue_loc.precision.autocast`); `fp32` keeps PyTorch's kernel. Training (autograd),
-masked (padded) batches, other head sizes and CPUs without AVX-512-BF16 always take PyTorch's.
-The switch is per thread, as the worker threads of `match_features` each enter it.
+A switch, not always on: the kernel rounds q, k, v and the probabilities to bf16 or int8, so
+matches move a little. `precision: auto`, the presets' default, turns it on for inference on the
+CPU (`mambaglue_loc.precision.autocast`); `fp32` keeps PyTorch's kernel. Training (autograd),
+masked (padded) batches, head sizes other than 32 and 64, other dtypes and CPUs with neither
+instruction set always take PyTorch's. The switch is per thread, as the worker threads of
+`match_features` each enter it.
 """
 
 from __future__ import annotations
@@ -22,17 +24,18 @@ import torch.nn.functional as F
 from . import native
 
 _state = threading.local()
+MAX_KEYS = 65536  # attention_kernel.c's MAXKEYS: int8's int32 sums
 
 
 @contextlib.contextmanager
-def bf16_dot_products() -> Iterator[None]:
-    """Within this thread's block, attention on the CPU takes the native bf16 kernel."""
-    previous = getattr(_state, "bf16", False)
-    _state.bf16 = True
+def native_dot_products() -> Iterator[None]:
+    """Within this thread's block, attention on the CPU takes the native kernel."""
+    previous = getattr(_state, "native", False)
+    _state.native = True
     try:
         yield
     finally:
-        _state.bf16 = previous
+        _state.native = previous
 
 
 def attention(
@@ -52,13 +55,13 @@ def attention(
 
 def _native_applies(q, k, v, attn_mask) -> bool:
     return (
-        getattr(_state, "bf16", False)
+        getattr(_state, "native", False)
         and attn_mask is None
         and not torch.is_grad_enabled()
         and all(t.device.type == "cpu" and t.dtype == torch.float32 for t in (q, k, v))
-        and q.shape[-1] == k.shape[-1] == v.shape[-1] == 32
+        and q.shape[-1] == k.shape[-1] == v.shape[-1] in (32, 64)
         and q.shape[:-2] == k.shape[:-2] == v.shape[:-2]
-        and k.shape[-2] == v.shape[-2] > 0
+        and 0 < k.shape[-2] == v.shape[-2] <= MAX_KEYS
     )
 
 
@@ -69,7 +72,7 @@ def _native_attention(kernel, q, k, v, scale: float | None) -> torch.Tensor:
     out = torch.empty_like(q)
     scale = d**-0.5 if scale is None else scale
     status = kernel(
-        q.data_ptr(), k.data_ptr(), v.data_ptr(), out.data_ptr(), q.shape[0], m, n, scale
+        q.data_ptr(), k.data_ptr(), v.data_ptr(), out.data_ptr(), q.shape[0], m, n, d, scale
     )
     if status != 0:
         raise MemoryError(f"native attention failed (status {status}) on {q.shape[0]} x {m} x {n}")

@@ -4,7 +4,7 @@ C compiler, as one library.
 `mamba_branch()` and `attention()` return a kernel as a ctypes function (the call releases the
 GIL), or None where env `MAMBAGLUE_NATIVE=0`, no compiler is found (`$CC`, else `cc` or `gcc`) or it
 fails; then one log line says that they fall back to PyTorch. `attention()` is also None on a
-CPU without AVX-512-BF16. It is decided once per process.
+CPU with neither AVX-512-BF16 nor AVX-512-VNNI. It is decided once per process.
 
 The library is cached in `$XDG_CACHE_HOME/mambaglue_loc` (default `~/.cache/mambaglue_loc`), a
 fresh temporary directory where that is not writable, under a name keyed by the source, the
@@ -34,6 +34,8 @@ COMPILE_FLAGS = ["-O3", "-ffast-math", "-march=native", "-fPIC"]
 # Linked in a separate step, without -ffast-math: gcc < 13 would link crtfastmath.o into the
 # library, which turns on flush-to-zero for the whole process when the library is loaded.
 LINK_FLAGS = ["-shared", "-lm"]
+
+ATTENTION_KINDS = ("bf16", "int8")  # in order of preference
 
 _lock = threading.Lock()
 
@@ -116,9 +118,10 @@ def _load() -> ctypes.CDLL | None:
     branch = library.mambaglue_mamba_branch
     branch.argtypes = [ctypes.c_void_p] * 12 + [ctypes.c_long] * 6
     branch.restype = ctypes.c_int
-    attention = library.mambaglue_attention_bf16
-    attention.argtypes = [ctypes.c_void_p] * 4 + [ctypes.c_long] * 3 + [ctypes.c_float]
-    attention.restype = ctypes.c_int
+    for kind in ATTENTION_KINDS:
+        attention = getattr(library, f"mambaglue_attention_{kind}")
+        attention.argtypes = [ctypes.c_void_p] * 4 + [ctypes.c_long] * 4 + [ctypes.c_float]
+        attention.restype = ctypes.c_int
     return library
 
 
@@ -137,17 +140,20 @@ def mamba_branch():
 
 
 @functools.cache
-def attention():
-    """The bf16 attention `f(q, k, v, out, batch, M, N, scale) -> status` (see
-    attention_kernel.c), or None: no library, or a CPU without AVX-512-BF16."""
+def attention(kind: str | None = None):
+    """The attention `f(q, k, v, out, batch, M, N, dim, scale) -> status` (see
+    attention_kernel.c) with `kind` ("bf16": AVX-512-BF16, "int8": AVX-512-VNNI) dot products;
+    by default the first of ATTENTION_KINDS this CPU has (bf16 keeps more of the matches).
+    None: no library, or a CPU without those instructions."""
     library = _library()
     if library is None:
         return None
-    kernel = library.mambaglue_attention_bf16
-    if kernel(None, None, None, None, 0, 0, 0, 1.0) == -1:  # built without AVX-512-BF16
-        logger.info("no AVX-512-BF16 here: attention stays with PyTorch's fp32 kernel")
-        return None
-    return kernel
+    for name in ATTENTION_KINDS if kind is None else (kind,):
+        kernel = getattr(library, f"mambaglue_attention_{name}")
+        if kernel(None, None, None, None, 0, 0, 0, 0, 1.0) != -1:  # -1: not built for this CPU
+            return kernel
+    logger.info("no %s attention on this CPU: PyTorch's fp32 kernel runs", kind or "native")
+    return None
 
 
 def clear() -> None:
