@@ -5,8 +5,8 @@ computes what depends on one image alone (its tokens, positional encoding and fi
 per image, kept in a small cache by image name: in hloc's flows an image is in many pairs.
 
 Inference options: `precision` ("auto": fp32 but for attention's dot products in bf16 on a CPU
-with AVX-512-BF16, in int8 on one with AVX-512-VNNI and no BF16; "fp32"; "bf16" autocast, on CUDA or a CPU with AMX / AVX-512-BF16; "fp16"
-autocast on CUDA), `compile`
+with AVX-512-BF16, in int8 on one with AVX-512-VNNI and no BF16; "fp32"; "bf16" autocast, on
+CUDA or a CPU with AMX / AVX-512-BF16; "fp16" autocast on CUDA), `compile`
 (`torch.compile` of `forward`, opt-in, see docs/latency.md: eager with a log line where no C++
 compiler is found), and always `torch.inference_mode`. Without shipped weights a preset refuses
 to run unless `allow_random_weights` is set (tests, and the untrained baseline).
