@@ -132,7 +132,7 @@ def test_switch_decides_the_path(preferred, monkeypatch):
         calls.append(args[4:8])  # batch, m, n, dim
         return preferred(*args)
 
-    monkeypatch.setattr(native, "attention", lambda: counted)
+    monkeypatch.setattr(native, "attention", lambda kind=None: counted)
     q, k, v = qkv(1, 4, 50, 60, seed=2, dim=64)
     mask = torch.ones(1, 1, 1, 60, dtype=torch.bool)
     with torch.inference_mode():
@@ -163,7 +163,7 @@ def test_auto_precision_switches_it_on_only_on_the_cpu():
 
 @pytest.mark.parametrize("cls", [MambaGlue, LightGlue])
 def test_shipped_weights_with_native_attention_match_the_fixed_pair(kernel, monkeypatch, cls):
-    monkeypatch.setattr(native, "attention", lambda: kernel)
+    monkeypatch.setattr(native, "attention", lambda kind=None: kernel)
     data = fixed_pair()
     with attention.native_dot_products():
         m0 = shipped_matches0(cls, data)

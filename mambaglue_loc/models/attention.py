@@ -47,10 +47,17 @@ def attention(
 ) -> torch.Tensor:
     """`F.scaled_dot_product_attention(q, k, v, attn_mask, scale=scale)`; q, k, v: (..., L, d)."""
     if _native_applies(q, k, v, attn_mask):
-        kernel = native.attention()
+        kernel = _kernel(q.shape[-1])
         if kernel is not None:
             return _native_attention(kernel, q, k, v, scale)
     return F.scaled_dot_product_attention(q, k, v, attn_mask=attn_mask, scale=scale)
+
+
+def _kernel(head_size: int):
+    """The native kernel for a head size. The bf16 path at 64 has not run on a CPU yet (it was
+    written on one without AVX-512-BF16; tests/test_attention_kernel.py runs it where there is
+    one): until it has, head size 64 takes int8 on every CPU that has VNNI."""
+    return native.attention("int8") if head_size == 64 else native.attention()
 
 
 def _native_applies(q, k, v, attn_mask) -> bool:
