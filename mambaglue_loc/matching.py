@@ -39,14 +39,14 @@ DEFAULT_MATCHERS = {"sift": "mambaglue", "aliked": "aliked+lightglue", "disk": "
 
 def default_matcher(extractor: str | dict) -> str:
     """The matcher preset for the features of `extractor` (a preset name or conf)."""
-    return DEFAULT_MATCHERS[_features_of(extractor)]
+    return DEFAULT_MATCHERS[features_of(extractor)]
 
 
 def check_features(matcher: str | dict, extractor: str | dict) -> None:
     """Refuse a learned matcher on features its weights were not trained for: the descriptors
     have the same size (SIFT, ALIKED and DISK: 128), so it would run, and match badly."""
     model = resolve("matchers", matcher)["model"]
-    trained_for, features = model.get("features"), _features_of(extractor)
+    trained_for, features = model.get("features"), features_of(extractor)
     if model.get("name") == "learned" and trained_for != features:
         name = matcher if isinstance(matcher, str) else model.get("preset")
         raise InputError(
@@ -55,7 +55,9 @@ def check_features(matcher: str | dict, extractor: str | dict) -> None:
         )
 
 
-def _features_of(extractor: str | dict) -> str:
+def features_of(extractor: str | dict) -> str:
+    """The features family ("sift", "aliked", "disk") of an extractor preset name or conf: what
+    a learned matcher's weights must have been trained for."""
     from .extractors import EXTRACTORS
 
     name = resolve("extractors", extractor)["model"]["name"]

@@ -25,10 +25,9 @@ import torch
 import yaml
 from tqdm import tqdm
 
-from ..extraction import confs as extraction_confs
-from ..extractors import EXTRACTORS
 from ..geometry import corner_error, estimate_homography
 from ..io import load_torch_file
+from ..matching import features_of
 from ..models.mambaglue import PRESETS, MambaGlue, filter_matches
 from ..precision import autocast
 from ..presets import CONFIG_DIR, merge
@@ -277,7 +276,7 @@ def check_features(conf: dict) -> None:
     wanted = conf["model"].get("features", "sift")
     for stage in conf["stages"]:
         extractor = extractor_of(stage_data_conf(conf, stage)["data"][stage["data"]])
-        features = EXTRACTORS[extraction_confs[extractor]["model"]["name"]].features
+        features = features_of(extractor)
         if features != wanted:
             raise ValueError(
                 f"Stage {stage['name']} trains on {extractor} pairs ({features} features), the "
