@@ -414,7 +414,7 @@ def train(
             indices = batch_indices(conf["seed"], local, stage["batch_size"], size)
             batch = to_device(collate([dataset[i] for i in indices]), device)
             started = time.perf_counter()
-            if teacher is not None and stage["loss"] == "matching":
+            if teacher is not None and stage.get("loss_options", {}).get("distill_weight"):
                 with torch.no_grad():
                     batch["teacher_log_assignment"] = teacher(batch)["log_assignments"][-1]
             with autocast(device, conf["precision"]):
