@@ -6,6 +6,7 @@ PyTorch with one log line."""
 import copy
 import logging
 import os
+import platform
 
 import pytest
 import torch
@@ -139,3 +140,23 @@ def test_without_native_kernels_falls_back_to_pytorch(
     assert torch.equal(first, second)
     assert_close(first, in_float64(module, x, None))
     assert len(caplog.records) == 1 and "fall back to PyTorch" in caplog.text
+
+
+@pytest.mark.parametrize("march,lanes", [("x86-64-v3", 8), ("x86-64", 4)])
+def test_builds_for_other_cpu_kinds_equal_pytorch(
+    kernel, march, lanes, fresh_loader, tmp_path, monkeypatch
+):
+    """The build an AVX2-only or an SSE-only x86 CPU gets (MAMBAGLUE_MARCH, run on this one):
+    its vectors as wide as those registers, the same outputs; no native attention there."""
+    if platform.machine() != "x86_64":
+        pytest.skip("x86 targets")
+    monkeypatch.setenv("XDG_CACHE_HOME", str(tmp_path))
+    monkeypatch.setenv("MAMBAGLUE_MARCH", march)
+    assert native.paths().startswith(f"Mamba branch: native, {lanes} floats")
+    assert native.attention() is None
+    for b, length, dim in [(1, 1, 64), (2, 257, 128)]:
+        module = branch(dim, 8, 4, seed=length, strong=True)
+        x = torch.randn(b, length, dim)
+        with torch.inference_mode():
+            out = module._native(native.mamba_branch(), module.in_proj(x), None)
+        assert_close(out, in_float64(module, x, None))

@@ -4,9 +4,11 @@
    SiLU, two small projections, softplus, the scan's own), each a pass over memory with its own
    dispatch; at 1,024 keypoints they cost more than the scan itself. Here every input is read
    once and the scan's state stays in L1. native.py compiles this file at run time with
-   -O3 -ffast-math -march=native. The loops are written in GCC's vector extensions, 16 floats
-   (one AVX-512 register, two AVX2 ones) at a time, so that they vectorise on any CPU. Plain C,
-   no torch or Python headers: called via ctypes.
+   -O3 -ffast-math -march=native. The loops are written in GCC's vector extensions, one
+   register of the target wide (16 floats with AVX-512, 8 with AVX2, 4 otherwise), so that they
+   vectorise on any CPU: vectors wider than the registers made the compiler spill the scan's
+   states, 8x the time on AVX2 (docs/latency.md). Plain C, no torch or Python headers: called
+   via ctypes.
 
    Rows are tokens. The input u0 holds `segments` independent sequences: sequence s is rows
    [start[s], start[s] + length[s]); rows past a sequence's length up to the next start are
@@ -22,12 +24,20 @@
    Shapes, all contiguous float32: u0 (rows, d); conv_w (K, d) (tap-major); conv_b, dt_b, D (d);
    x_w (d, R + 2n) and dt_w (R, d) (both transposed); A2 (n, d); out (rows, 2d); work
    (rows, d + 2n) of scratch. Returns 0, or -1 for sizes it does not take (d not a multiple of
-   16, R + 2n > 32, n > 16): the caller then uses PyTorch. */
+   16, R + 2n > 32, n > 16): the caller then uses PyTorch. `mambaglue_mamba_lanes()` says how
+   many floats a vector of this build holds. */
 #include <math.h>
 #include <string.h>
 
-#define LANES 16 /* floats per vector */
-#define PROJ 32  /* the projections [r | B | C] of a row: R + 2n <= PROJ, two vectors */
+#if defined(__AVX512F__)
+#define LANES 16 /* floats per vector: one register */
+#elif defined(__AVX__)
+#define LANES 8
+#else
+#define LANES 4
+#endif
+#define PROJ 32 /* the projections [r | B | C] of a row: R + 2n <= PROJ */
+#define PROJ_VECTORS (PROJ / LANES)
 #define STATES 16
 
 typedef float vf __attribute__((vector_size(4 * LANES)));
@@ -83,7 +93,7 @@ static void project(const float *u0, const float *conv_w, const float *conv_b, c
             padded_x_w[j][q] = q < nproj ? x_w[j * nproj + q] : 0.0f;
     for (long t = 0; t < length; t++) {
         float *u = out + t * 2 * d + d, *delta = work + t * (d + 2 * n);
-        vf proj_low = {0}, proj_high = {0};
+        vf acc[PROJ_VECTORS] = {0};
         for (long j0 = 0; j0 < d; j0 += LANES) {
             vf a = load(conv_b + j0);
             for (long i = 0; i < K; i++) {
@@ -93,14 +103,13 @@ static void project(const float *u0, const float *conv_w, const float *conv_b, c
             }
             a = a / (1.0f + exp2v(a * (float)-M_LOG2E)); /* SiLU */
             store(u + j0, a);
-            for (long j = 0; j < LANES; j++) {
-                proj_low += load(padded_x_w[j0 + j]) * a[j];
-                proj_high += load(padded_x_w[j0 + j] + LANES) * a[j];
-            }
+            for (long j = 0; j < LANES; j++)
+                for (long q = 0; q < PROJ_VECTORS; q++)
+                    acc[q] += load(padded_x_w[j0 + j] + q * LANES) * a[j];
         }
         float proj[PROJ];
-        store(proj, proj_low);
-        store(proj + LANES, proj_high);
+        for (long q = 0; q < PROJ_VECTORS; q++)
+            store(proj + q * LANES, acc[q]);
         memcpy(delta + d, proj + R, sizeof(float) * 2 * n); /* B, C */
         for (long j0 = 0; j0 < d; j0 += LANES) {
             vf a = load(dt_b + j0);
@@ -115,9 +124,7 @@ static void project(const float *u0, const float *conv_w, const float *conv_b, c
 static void scan(const float *A2, const float *D, float *out, const float *work, long length,
                  long d, long n, long j0)
 {
-    vf h[STATES] = {0}, a2[STATES];
-    for (long k = 0; k < n; k++)
-        a2[k] = load(A2 + k * d + j0);
+    vf h[STATES] = {0}; /* in registers; A2 is read from L1 each step, which leaves room */
     const vf Dj = load(D + j0);
     for (long t = 0; t < length; t++) {
         const float *delta_t = work + t * (d + 2 * n), *B = delta_t + d, *C = B + n;
@@ -125,7 +132,7 @@ static void scan(const float *A2, const float *D, float *out, const float *work,
         const vf delta = load(delta_t + j0), u = load(y + d), du = delta * u;
         vf acc = Dj * u;
         for (long k = 0; k < n; k++) {
-            h[k] = exp2v(delta * a2[k]) * h[k] + du * B[k];
+            h[k] = exp2v(delta * load(A2 + k * d + j0)) * h[k] + du * B[k];
             acc += C[k] * h[k];
         }
         store(y, acc);
@@ -151,3 +158,5 @@ int mambaglue_mamba_branch(const float *u0, const float *conv_w, const float *co
     }
     return 0;
 }
+
+long mambaglue_mamba_lanes(void) { return LANES; }

@@ -8,7 +8,9 @@ CPU with neither AVX-512-BF16 nor AVX-512-VNNI. It is decided once per process.
 
 The library is cached in `$XDG_CACHE_HOME/mambaglue_loc` (default `~/.cache/mambaglue_loc`), a
 fresh temporary directory where that is not writable, under a name keyed by the source, the
-compiler, the flags and the CPU (the flags are -march=native). It is built under a temporary
+compiler, the flags and the CPU. The target is -march=native; env `MAMBAGLUE_MARCH` names
+another (e.g. x86-64-v3: AVX2 only), which the tests use to check the kernels of other CPU kinds
+on this one. It is built under a temporary
 name and renamed into place, so concurrent processes never load a partial file.
 """
 
@@ -30,7 +32,7 @@ from pathlib import Path
 logger = logging.getLogger(__name__)
 
 SOURCES = [Path(__file__).with_name(name) for name in ("mamba_kernel.c", "attention_kernel.c")]
-COMPILE_FLAGS = ["-O3", "-ffast-math", "-march=native", "-fPIC"]
+BASE_FLAGS = ["-O3", "-ffast-math", "-fPIC"]
 # Linked in a separate step, without -ffast-math: gcc < 13 would link crtfastmath.o into the
 # library, which turns on flush-to-zero for the whole process when the library is loaded.
 LINK_FLAGS = ["-shared", "-lm"]
@@ -70,10 +72,15 @@ def _cache_dir() -> Path:
     return Path(tempfile.mkdtemp(prefix="mambaglue_loc-"))
 
 
+def compile_flags() -> list[str]:
+    return [*BASE_FLAGS, f"-march={os.environ.get('MAMBAGLUE_MARCH') or 'native'}"]
+
+
 def _build(cc: list[str]) -> Path:
     """The compiled library, from the cache or compiled now; raises where compilation fails."""
     sources = [source.read_bytes() for source in SOURCES]
-    key = hashlib.sha256(repr((sources, cc, COMPILE_FLAGS, LINK_FLAGS, _cpu())).encode())
+    flags = compile_flags()
+    key = hashlib.sha256(repr((sources, cc, flags, LINK_FLAGS, _cpu())).encode())
     cache = _cache_dir()
     library = cache / f"kernels-{key.hexdigest()[:16]}.so"
     if library.exists():
@@ -82,7 +89,7 @@ def _build(cc: list[str]) -> Path:
         objects = [str(Path(work, source.stem + ".o")) for source in SOURCES]
         lib = Path(work, "kernels.so")
         commands = [
-            [*cc, *COMPILE_FLAGS, "-c", str(source), "-o", obj]
+            [*cc, *flags, "-c", str(source), "-o", obj]
             for source, obj in zip(SOURCES, objects, strict=True)
         ]
         for command in [*commands, [*cc, *objects, "-o", str(lib), *LINK_FLAGS]]:
@@ -110,14 +117,14 @@ def _load() -> ctypes.CDLL | None:
         if isinstance(error, subprocess.CalledProcessError):  # the compiler's first error
             lines = [line for line in error.stderr.splitlines() if "error" in line] or lines
         logger.warning(
-            "native kernels unavailable (%s): the Mamba branch and attention fall back to "
-            "PyTorch",
+            "native kernels unavailable (%s): the Mamba branch and attention fall back to PyTorch",
             lines[0],
         )
         return None
     branch = library.mambaglue_mamba_branch
     branch.argtypes = [ctypes.c_void_p] * 12 + [ctypes.c_long] * 6
     branch.restype = ctypes.c_int
+    library.mambaglue_mamba_lanes.restype = ctypes.c_long
     for kind in ATTENTION_KINDS:
         attention = getattr(library, f"mambaglue_attention_{kind}")
         attention.argtypes = [ctypes.c_void_p] * 4 + [ctypes.c_long] * 4 + [ctypes.c_float]
@@ -154,6 +161,27 @@ def attention(kind: str | None = None):
             return kernel
     logger.info("no %s attention on this CPU: PyTorch's fp32 kernel runs", kind or "native")
     return None
+
+
+VECTOR_UNITS = {16: "AVX-512", 8: "AVX2", 4: "SSE"}
+
+
+def paths() -> str:
+    """Which CPU paths run, for benchmark reports: e.g. "Mamba branch: native, 8 floats a
+    vector (AVX2); attention: PyTorch fp32"."""
+    library = _library()
+    if library is None:
+        return "Mamba branch and attention: PyTorch (no native kernels)"
+    lanes = library.mambaglue_mamba_lanes()
+    unit = VECTOR_UNITS.get(lanes, "")
+    kernel = attention()
+    kind = next(
+        (k for k in ATTENTION_KINDS if kernel is getattr(library, f"mambaglue_attention_{k}")), None
+    )
+    return (
+        f"Mamba branch: native, {lanes} floats a vector ({unit}); attention under precision "
+        f"auto: {f'native {kind} dot products' if kind else 'PyTorch fp32'}"
+    )
 
 
 def clear() -> None:

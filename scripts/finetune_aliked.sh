@@ -1,0 +1,22 @@
+#!/usr/bin/env bash
+# Issue 49's twin fine-tuning runs on a CPU, in the background and across sessions: MambaGlue-ALIKED
+# and its fair control (LightGlue-ALIKED) take turns of CHUNK minutes on one thread each, so both
+# stay at about the same step and one core is left free. Run again in a new session: each run
+# resumes from its checkpoint; a finished run (weights.pth) is skipped.
+#   nohup bash scripts/finetune_aliked.sh > runs/finetune_aliked.log 2>&1 &
+set -euo pipefail
+cd "$(dirname "$0")/.."
+chunk=${CHUNK:-30}
+threads=${THREADS:-1}
+while true; do
+  pending=0
+  for preset in mambaglue lightglue; do
+    out=runs/${preset}_aliked_ft
+    [ -f "$out/weights.pth" ] && continue
+    pending=1
+    python -m mambaglue_loc.train --conf "configs/train/${preset}_aliked_ft.yaml" --output "$out" \
+      --resume --threads "$threads" --max_minutes "$chunk"
+  done
+  [ "$pending" -eq 0 ] && break
+done
+echo "both runs finished"
