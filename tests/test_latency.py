@@ -1,5 +1,6 @@
 """The latency benchmark's parts on tiny sizes: inputs, timing loop, report. No timing asserts."""
 
+import cv2
 import numpy as np
 import pytest
 
@@ -38,7 +39,7 @@ def test_exact_size_cuts_or_pads():
     assert (desc >= 0).all() and np.allclose(np.linalg.norm(desc, axis=1), 1, atol=1e-4)
     again = latency.exact_size(f, 130, IMAGE, np.random.default_rng(0))
     assert all(np.array_equal(again[k], padded[k]) for k in f)
-    with pytest.raises(ValueError, match="No SIFT keypoints"):
+    with pytest.raises(ValueError, match="No keypoints"):
         latency.exact_size(features(0), 10, IMAGE, np.random.default_rng(0))
 
 
@@ -51,7 +52,7 @@ def test_inputs_have_exact_sizes_and_are_sifts_strongest():
     sift_conf = {k: v for k, v in load_preset("extractors", "sift")["model"].items() if k != "name"}
     images = latency.render_pair(0, IMAGE, TINY_SCENE)
     for image, f in zip(images, inputs[16], strict=True):
-        direct = SIFT({**sift_conf, "max_keypoints": 16})(image)
+        direct = SIFT({**sift_conf, "max_keypoints": 16})(cv2.cvtColor(image, cv2.COLOR_RGB2GRAY))
         assert all(np.array_equal(direct[key], f[key]) for key in direct)
 
 
@@ -128,6 +129,7 @@ def test_report_states_the_ratio_at_1024():
         "rows": rows,
         "branches": {"milliseconds": {"mamba": {1024: 2.0}}, "exponents": {"mamba": None}},
         "weights": {"mambaglue": "random", "lightglue": "random"},
+        "features": "sift",
     }
     text = latency.render_report(result, "python -m x", {"CPU": "test"})
     assert "MambaGlue / LightGlue at 1024 keypoints, full depth, fp32, cpu: 1.05×" in text
@@ -149,3 +151,25 @@ def test_end_to_end_tiny(tmp_path):
     assert "<!-- latency:cpu:begin -->" in text and "| 24 | exit |" in text
     assert "Command: `python -m test`" in text and "no ratio at 1024" in text
     assert (tmp_path / "docs" / "images" / "latency.png").stat().st_size > 1000
+
+
+def test_end_to_end_tiny_at_the_papers_size(tmp_path):
+    """`--features aliked`: ALIKED inputs, d 256 / 9 layers, LightGlue with its released weights
+    and MambaGlue started from them, in its own section beside the SIFT one; the report says
+    which CPU paths ran."""
+    conf = {
+        "features": "aliked",
+        "sizes": [16],
+        "repeats": 1,
+        "warmup": 0,
+        "devices": ["cpu"],
+        "precisions": ["fp32"],
+        "image_size": (320, 240),
+        "scene_conf": TINY_SCENE,
+    }
+    output = latency.run_benchmark(conf, tmp_path / "latency.md", "python -m test")
+    text = output.read_text()
+    assert "<!-- latency:cpu:aliked:begin -->" in text and "| 16 | full |" in text
+    assert "aliked: d 256, 9 layers, 4 heads" in text and "- CPU paths: " in text
+    assert latency.RELEASED_START in text
+    assert (tmp_path / "images" / "latency_cpu_aliked.png").exists()

@@ -12,7 +12,7 @@ import pytest
 import torch
 
 from mambaglue_loc.models import native
-from mambaglue_loc.models.mambaglue import MambaBranch
+from mambaglue_loc.models.mambaglue import LearnableFourierPositionalEncoding, MambaBranch, Mixer
 
 
 @pytest.fixture
@@ -160,3 +160,33 @@ def test_builds_for_other_cpu_kinds_equal_pytorch(
         with torch.inference_mode():
             out = module._native(native.mamba_branch(), module.in_proj(x), None)
         assert_close(out, in_float64(module, x, None))
+
+
+@pytest.mark.parametrize("threads", [1, 2])
+def test_mixer_has_the_kernel_write_into_the_update_input(kernel, threads):
+    """The inference path of the mixer: the kernel writes its columns of the update MLP's input
+    in place, both images in one call split over PyTorch's threads (images of different
+    lengths, as after pruning), and `single` on one image: the same as PyTorch's path."""
+    torch.manual_seed(8)
+    mixer = Mixer(64, 4, True, 8, 4).eval()
+    with torch.no_grad():
+        for p in mixer.parameters():
+            p.add_(torch.randn_like(p) * 0.1)
+    posenc = LearnableFourierPositionalEncoding(2, 16)
+    x0, x1 = torch.randn(1, 40, 64), torch.randn(1, 33, 64)
+    e0, e1 = (posenc(torch.rand(1, x.shape[1], 2)) for x in (x0, x1))
+    before = torch.get_num_threads()
+    torch.set_num_threads(threads)
+    try:
+        with torch.inference_mode():
+            assert mixer.mamba.update_inputs([x0, x1], [x0, x1]) is not None  # it runs
+            out0, out1 = mixer(x0, x1, e0, e1)
+            single = mixer.single(x1, e1)
+    finally:
+        torch.set_num_threads(before)
+    with torch.no_grad():
+        reference = copy.deepcopy(mixer).double()
+        args = [t.double() for t in (x0, x1, e0, e1)]
+        expected0, expected1 = reference(*args)
+    for out, expected in [(out0, expected0), (out1, expected1), (single, expected1)]:
+        assert_close(out, expected)

@@ -1,11 +1,15 @@
 """Latency per pair of MambaGlue vs the LightGlue preset, 256 to 4096 keypoints (issue 3).
 
-    python -m mambaglue_loc.benchmark.latency [--sizes 256 512 1024 2048 4096] [--repeats 11]
-        [--threads T] [--device cpu [cuda]] [--precision fp32 auto bf16] [--output docs/latency.md]
+    python -m mambaglue_loc.benchmark.latency [--features sift|aliked] [--sizes 256 ... 4096]
+        [--repeats 11] [--threads T] [--device cpu [cuda]] [--precision fp32 auto bf16]
+        [--output docs/latency.md]
 
-One real pair (two nearby views of a synthetic plaza, OpenCV SIFT) is cut to exactly K
-keypoints per image: the K strongest, which is what `SIFT(max_keypoints=K)` returns, padded by
-jittered copies when fewer are found. Both presets get the training conf's model size and run
+One real pair (two nearby views of a synthetic plaza) is cut to exactly K keypoints per image:
+the K strongest, which is what the extractor at `max_keypoints=K` returns, padded by jittered
+copies when fewer are found. `--features sift` (default): OpenCV SIFT and the training conf's
+model size with the shipped SIFT weights; `aliked`: ALIKED and the paper's size (d 256, 9
+layers), LightGlue with its released weights and MambaGlue with `mambaglue_aliked` where it is
+shipped, else started from those released weights (the same cost). Both presets run
 at full depth and with the exit test; configurations are interleaved (each repeat times all of
 them, alternating direction) after a warm-up, under `torch.inference_mode`, and the report
 gives medians and IQRs, and ratios as the median of the per-round ratios. The Mamba and
@@ -18,6 +22,7 @@ from __future__ import annotations
 
 import argparse
 import logging
+import os
 import platform
 import shlex
 import subprocess
@@ -33,23 +38,31 @@ import torch
 from tqdm import tqdm
 
 from .. import memory
-from ..extractors import SIFT
+from ..extraction import build_extractor
 from ..io import atomic_output, write_block
 from ..models import native
-from ..models.mambaglue import FEATURES, PRESETS, WEIGHTS_DIR, MambaGlue
+from ..models.mambaglue import (
+    FEATURES,
+    PRESETS,
+    RELEASED,
+    RELEASED_PREFIX,
+    WEIGHTS_DIR,
+    MambaGlue,
+    read_released_lightglue,
+)
 from ..precision import autocast, cpu_has_bf16
 from ..presets import load_preset
 from ..synthetic import build_scene, intrinsics, render_view, sample_camera_poses
 
 logger = logging.getLogger(__name__)
 
-FEATURES_NAME = "sift"
 IMAGE_SIZE = (1280, 960)  # (w, h): enough texture for 4096 SIFT keypoints per view
 MODES = {
     "full": {"depth_confidence": -1, "width_confidence": -1},
     "exit": {},  # the model's exit test and pruning defaults (0.95 / 0.99)
 }
 default_conf = {
+    "features": "sift",  # sift: the training conf's size; aliked: the paper's (issue 51)
     "sizes": [256, 512, 1024, 2048, 4096],
     "repeats": 11,
     "warmup": 1,
@@ -64,40 +77,43 @@ default_conf = {
 MIN_REPEATS = 3
 MARKER = "<!-- latency:{device}:{edge} -->"
 PLOT_LINK = "images/latency{suffix}.png"
+RELEASED_START = "released (MambaGlue: started from them, its own branch at zero)"
 
 
 # ---------------------------------------------------------------------------------------------
-# Inputs: one real SIFT pair, exactly K keypoints per image.
+# Inputs: one real pair, exactly K keypoints per image.
 # ---------------------------------------------------------------------------------------------
 def render_pair(
     seed: int = 0, size: tuple[int, int] = IMAGE_SIZE, scene_conf: dict | None = None
 ) -> list[np.ndarray]:
-    """Two grayscale views of plaza `seed`, 0.5-2.5 m and up to 12 degrees apart (overlapping,
-    so that a trained model finds matches and its exit test has something to be confident of)."""
+    """Two RGB views of plaza `seed`, 0.5-2.5 m and up to 12 degrees apart (overlapping, so
+    that a trained model finds matches and its exit test has something to be confident of)."""
     scene = build_scene(seed, scene_conf)
     rng = np.random.default_rng(seed)
     reference = sample_camera_poses(scene, 1, rng)
     nearby = sample_camera_poses(scene, 1, rng, near=reference)
     w, h = size
     K = intrinsics(w, h, 550.0 * w / 640)
-    views = [render_view(scene, K, pose, w, h, rng=rng)[0] for pose in (reference[0], nearby[0])]
-    return [cv2.cvtColor(view, cv2.COLOR_RGB2GRAY) for view in views]
+    return [render_view(scene, K, pose, w, h, rng=rng)[0] for pose in (reference[0], nearby[0])]
 
 
 def exact_size(
     features: dict[str, np.ndarray], k: int, image_size: tuple[int, int], rng: np.random.Generator
 ) -> dict[str, np.ndarray]:
     """Exactly `k` keypoints: the `k` strongest (features come strongest first), or all of them
-    padded by copies jittered by ~1 px with slightly perturbed (still RootSIFT-like) descriptors."""
+    padded by copies jittered by ~1 px with slightly perturbed unit descriptors (RootSIFT's stay
+    non-negative)."""
     n = len(features["keypoints"])
     if n == 0:
-        raise ValueError("No SIFT keypoints in the benchmark image: cannot build inputs")
+        raise ValueError("No keypoints in the benchmark image: cannot build inputs")
     if n >= k:
         return {key: value[:k] for key, value in features.items()}
     pad = {key: value[rng.integers(0, n, size=k - n)] for key, value in features.items()}
     jitter = rng.normal(0, 1.0, pad["keypoints"].shape)
     pad["keypoints"] = np.clip(pad["keypoints"] + jitter, 0, np.asarray(image_size) - 1)
-    desc = np.clip(pad["descriptors"] + rng.normal(0, 0.02, pad["descriptors"].shape), 0, None)
+    desc = pad["descriptors"] + rng.normal(0, 0.02, pad["descriptors"].shape)
+    if (features["descriptors"] >= 0).all():
+        desc = np.clip(desc, 0, None)
     pad["descriptors"] = desc / (np.linalg.norm(desc, axis=1, keepdims=True) + 1e-6)
     return {
         key: np.concatenate([features[key], pad[key].astype(features[key].dtype)])
@@ -110,13 +126,18 @@ def build_inputs(
     seed: int = 0,
     image_size: tuple[int, int] = IMAGE_SIZE,
     scene_conf: dict | None = None,
+    features: str = "sift",
 ) -> dict[int, list[dict[str, np.ndarray]]]:
-    """`{K: [features0, features1]}` with exactly K keypoints each, from one rendered pair."""
+    """`{K: [features0, features1]}` with exactly K keypoints each, from one rendered pair, by
+    the extractor preset `features` at full resolution."""
     images = render_pair(seed, image_size, scene_conf)
-    sift_conf = {k: v for k, v in load_preset("extractors", "sift")["model"].items() if k != "name"}
-    extractor = SIFT({**sift_conf, "max_keypoints": max(sizes)})
+    extractor_conf = dict(load_preset("extractors", features)["model"])
+    extractor_conf["max_keypoints"] = max(sizes)
+    extractor = build_extractor({"model": extractor_conf})
+    if extractor.grayscale:
+        images = [cv2.cvtColor(image, cv2.COLOR_RGB2GRAY) for image in images]
     features = [extractor(image) for image in images]
-    logger.info("SIFT found %s keypoints", [len(f["keypoints"]) for f in features])
+    logger.info("Found %s keypoints", [len(f["keypoints"]) for f in features])
     rng = np.random.default_rng(seed)
     return {k: [exact_size(f, k, image_size, rng) for f in features] for k in sorted(sizes)}
 
@@ -130,6 +151,7 @@ def model_input(
         tensors = {
             key: torch.from_numpy(features[key]).float()[None].to(device)
             for key in ("keypoints", "descriptors", "scales", "oris")
+            if key in features
         }
         return {**tensors, "image_size": torch.tensor([image_size], device=device).float()}
 
@@ -139,21 +161,34 @@ def model_input(
 # ---------------------------------------------------------------------------------------------
 # Models and timing.
 # ---------------------------------------------------------------------------------------------
-def model_conf() -> dict:
-    """The model size both presets are trained at (configs/train/sift.yaml, `model:`)."""
+def model_conf(features: str = "sift") -> dict:
+    """The model size: for SIFT the one both presets are trained at (configs/train/sift.yaml,
+    `model:`), for learned features the paper's (FEATURES)."""
+    if features != "sift":
+        return dict(FEATURES[features])
     conf = load_preset("train", "sift")["model"]
     return {k: v for k, v in conf.items() if k not in ("features", "preset")}
 
 
-def build_model(preset: str, mode: str, seed: int = 0) -> tuple[MambaGlue, str]:
-    """The preset in a mode, with its shipped weights if they exist, else seeded random ones
-    (the same for both modes); returns the model and "shipped" or "random"."""
-    cls, conf = PRESETS[preset], {**model_conf(), **MODES[mode]}
-    if (WEIGHTS_DIR / f"{preset}_{FEATURES_NAME}.pth").exists():
-        return cls(features=FEATURES_NAME, **conf).eval(), "shipped"
+def build_model(
+    preset: str, mode: str, seed: int = 0, features: str = "sift"
+) -> tuple[MambaGlue, str]:
+    """The preset in a mode, with its shipped weights if they exist, else LightGlue's released
+    ones for learned features (MambaGlue started from them), else seeded random ones (the same
+    for both modes); returns the model and where its weights came from."""
+    cls, conf = PRESETS[preset], {**model_conf(features), **MODES[mode]}
+    if (WEIGHTS_DIR / f"{preset}_{features}.pth").exists():
+        return cls(features=features, **MODES[mode]).eval(), "shipped"
+    released = f"{features}_lightglue"
+    if released in RELEASED:
+        if preset == "lightglue":
+            return cls(**conf, weights=RELEASED_PREFIX + released).eval(), RELEASED_START
+        net = cls(**conf, weights=None)
+        net.start_from_lightglue(read_released_lightglue(released)["model"])
+        return net.eval(), RELEASED_START
     with torch.random.fork_rng(devices=[]):
         torch.manual_seed(seed)
-        return cls(**FEATURES[FEATURES_NAME], **conf, weights=None).eval(), "random"
+        return cls(**conf, weights=None).eval(), "random"
 
 
 def synchronizer(device: str) -> Callable[[], None]:
@@ -263,7 +298,7 @@ def benchmark_device(device: str, inputs: dict, conf: dict) -> dict:
     models, weights = {}, {}
     for preset in PRESETS:
         for mode in MODES:
-            net, weights[preset] = build_model(preset, mode, conf["seed"])
+            net, weights[preset] = build_model(preset, mode, conf["seed"], conf["features"])
             models[preset, mode] = net.to(device)
     precisions = usable_precisions(device, conf["precisions"])
     sync, rows = synchronizer(device), []
@@ -340,9 +375,15 @@ def cpu_model() -> str:
     return platform.processor() or "unknown CPU"
 
 
-def machine_info(device: str) -> dict[str, str]:
+def machine_info(device: str, features: str = "sift") -> dict[str, str]:
+    size = model_conf(features)
     info = {
+        "model": f"{features}: d {size['descriptor_dim']}, {size['n_layers']} layers, "
+        f"{size['num_heads']} heads",
         "CPU": cpu_model(),
+        "CPU flags": cpu_flags(),
+        "CPU paths": f"{native.paths()}; PyTorch's kernels: "
+        f"{torch.backends.cpu.get_cpu_capability()}",
         "CPU threads (torch)": str(torch.get_num_threads()),
         "native CPU bf16 (AMX / AVX-512-BF16)": "yes" if cpu_has_bf16() else "no",
         "torch": torch.__version__,
@@ -353,8 +394,28 @@ def machine_info(device: str) -> dict[str, str]:
     return info
 
 
-def plot_suffix(device: str) -> str:
-    return "" if device == "cpu" else f"_{device.replace(':', '')}"
+def cpu_flags() -> str:
+    """The vector instruction sets of this CPU that the kernels care about."""
+    try:
+        with open("/proc/cpuinfo") as f:
+            lines = (line for line in f if line.startswith("flags"))
+            flags = next(lines, ":").split(":", 1)[1].split()
+    except OSError:
+        flags = []
+    wanted = ("avx2", "avx512f", "avx512_vnni", "avx512_bf16", "amx_bf16")
+    return " ".join(flag for flag in wanted if flag in flags) or platform.machine()
+
+
+def section_name(device: str, features: str) -> str:
+    """The report's section key: the device, the features where they are not SIFT, and the
+    kernels' target where it is not this CPU's (MAMBAGLUE_MARCH, e.g. x86-64-v3: AVX2)."""
+    march = os.environ.get("MAMBAGLUE_MARCH")
+    parts = [device, *([features] if features != "sift" else []), *([march] if march else [])]
+    return ":".join(parts)
+
+
+def plot_suffix(section: str) -> str:
+    return "" if section == "cpu" else f"_{section.replace(':', '_')}"
 
 
 def _ms(row: dict) -> str:
@@ -380,7 +441,7 @@ def render_report(result: dict, command: str, info: dict[str, str]) -> str:
             "timings are valid, but an untrained model's confidence heads are random, so the "
             "exit-test rows say little"
             if random
-            else "shipped (mambaglue_loc/weights/)"
+            else ", ".join(sorted(set(result["weights"].values())))
         )
     )
     full = [index.get((1024, p, "full", "fp32")) for p in PRESETS]
@@ -447,7 +508,7 @@ def render_report(result: dict, command: str, info: dict[str, str]) -> str:
     exps = [branches["exponents"][n] for n in names]
     cells = " | ".join("–" if p is None else f"**{p:.2f}**" for p in exps)
     lines.append(f"| **p** | {cells} |")
-    link = PLOT_LINK.format(suffix=plot_suffix(device))
+    link = PLOT_LINK.format(suffix=plot_suffix(section_name(device, result["features"])))
     lines += ["", f"![latency on {device}]({link})", ""]
     return "\n".join(lines)
 
@@ -511,13 +572,18 @@ def run_benchmark(conf: dict, output: Path, command: str) -> Path:
     if conf["threads"]:
         torch.set_num_threads(conf["threads"])
     memory.bound_heap()  # the C heap as match_features runs the model (temporaries reused)
-    inputs = build_inputs(conf["sizes"], conf["seed"], conf["image_size"], conf["scene_conf"])
+    features = conf["features"]
+    inputs = build_inputs(
+        conf["sizes"], conf["seed"], conf["image_size"], conf["scene_conf"], features
+    )
     for device in conf["devices"]:
         with torch.inference_mode():
-            result = benchmark_device(device, inputs, conf)
-        plot_path = output.parent / PLOT_LINK.format(suffix=plot_suffix(device))
+            result = {**benchmark_device(device, inputs, conf), "features": features}
+        section = section_name(device, features)
+        plot_path = output.parent / PLOT_LINK.format(suffix=plot_suffix(section))
         plot(result, plot_path)
-        write_section(output, device, render_report(result, command, machine_info(device)))
+        info = machine_info(device, features)
+        write_section(output, section, render_report(result, command, info))
         logger.info("Wrote the %s latency table to %s, the plot to %s", device, output, plot_path)
     return output
 
@@ -525,6 +591,12 @@ def run_benchmark(conf: dict, output: Path, command: str) -> Path:
 def main(argv: list[str] | None = None) -> Path:
     argv = sys.argv[1:] if argv is None else argv
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument(
+        "--features",
+        choices=["sift", "aliked"],
+        default=default_conf["features"],
+        help="sift: the training conf's model size; aliked: the paper's",
+    )
     parser.add_argument("--sizes", type=int, nargs="+", default=default_conf["sizes"])
     parser.add_argument("--repeats", type=int, default=default_conf["repeats"])
     parser.add_argument("--warmup", type=int, default=default_conf["warmup"])
@@ -545,6 +617,7 @@ def main(argv: list[str] | None = None) -> Path:
     if args.repeats < 1 or min(args.sizes) < 1:
         parser.error("--repeats and --sizes must be positive")
     conf = {
+        "features": args.features,
         "sizes": args.sizes,
         "repeats": args.repeats,
         "warmup": args.warmup,

@@ -255,14 +255,42 @@ class MambaBranch(nn.Module):
         """`forward` after the input projection in `mamba_kernel.c`; None for sizes it does not
         take. Padding rows (past each sequence's mask count) come out as zeros."""
         b, length, inner = u0.shape
-        n, K = self.A_log.shape[1], self.conv.kernel_size[0]
-        conv_w, conv_b, x_w, dt_w, dt_b, A2, D = self._native_weights()
         counts = torch.full((b,), length) if mask is None else mask.sum(1)
-        start, u0 = torch.arange(b) * length, u0.contiguous()
-        out, work = u0.new_empty(b, length, 2 * inner), u0.new_empty(b * length, inner + 2 * n)
-        pointers = (u0, conv_w, conv_b, x_w, dt_w, dt_b, A2, D, start, counts, out, work)
-        status = kernel(*(t.data_ptr() for t in pointers), b * length, b, inner, n, self.dt_rank, K)
-        return out if status == 0 else None
+        out = u0.new_empty(b, length, 2 * inner)
+        return out if self._run_kernel(kernel, u0.contiguous(), counts, out) else None
+
+    def _run_kernel(self, kernel, u0: torch.Tensor, counts: torch.Tensor, out: torch.Tensor):
+        """`mamba_kernel.c` on the sequences u0[i, :counts[i]] into out (B x L x 2 inner, rows
+        of any stride); False for sizes it does not take."""
+        b, length, inner = u0.shape
+        n, K = self.A_log.shape[1], self.conv.kernel_size[0]
+        work = u0.new_empty(b * length, inner + 2 * n)
+        pointers = (u0, *self._native_weights(), torch.arange(b) * length, counts, out)
+        sizes = (b * length, b, inner, n, self.dt_rank, K)
+        threads = (*native.openmp(), torch.get_num_threads())  # the images on PyTorch's threads
+        status = kernel(
+            *(t.data_ptr() for t in pointers), out.stride(1), work.data_ptr(), *sizes, *threads
+        )
+        return status == 0
+
+    def update_inputs(self, xs: list[torch.Tensor], ss: list[torch.Tensor]):
+        """The mixer's update-MLP inputs [x | s | Scan(f(x)) | f(x)] of images that are batches
+        of one (x, s: 1 x L_i x dim), the kernel writing its columns in place: one call for all
+        images, split over PyTorch's threads, and no concatenation after it. None where the
+        kernel does not run (then `forward`, `pair`)."""
+        kernel = native.mamba_branch() if self._native_applies(xs[0]) else None
+        if kernel is None or any(x.shape[0] != 1 for x in xs):
+            return None
+        dim, inner = xs[0].shape[-1], self.in_proj.out_features
+        lengths = [x.shape[1] for x in xs]
+        inputs = xs[0].new_empty(len(xs), max(lengths), 2 * dim + 2 * inner)
+        u0 = xs[0].new_empty(len(xs), max(lengths), inner)
+        for i, (x, s, length) in enumerate(zip(xs, ss, lengths, strict=True)):
+            torch.addmm(self.in_proj.bias, x[0], self.in_proj.weight.t(), out=u0[i, :length])
+            inputs[i, :length, :dim], inputs[i, :length, dim : 2 * dim] = x[0], s[0]
+        if not self._run_kernel(kernel, u0, torch.tensor(lengths), inputs[..., 2 * dim :]):
+            return None
+        return [inputs[i : i + 1, :length] for i, length in enumerate(lengths)]
 
     def _native_weights(self) -> list[torch.Tensor]:
         """The weights in the layouts `mamba_kernel.c` reads, contiguous float32."""
@@ -320,8 +348,14 @@ class Mixer(nn.Module):
         s0, s1 = self.attention(x0, encoding0, mask0), self.attention(x1, encoding1, mask1)
         if self.mamba is None:
             return self._update(x0, s0), self._update(x1, s1)
-        branch0, branch1 = self.mamba.pair(x0, x1, mask0, mask1)
         folded = self._first_linear_on_branch()
+        if mask0 is None and mask1 is None:
+            inputs = self.mamba.update_inputs([x0, x1], [s0, s1])
+            if inputs is not None:
+                return self._update_from(x0, inputs[0], folded), self._update_from(
+                    x1, inputs[1], folded
+                )
+        branch0, branch1 = self.mamba.pair(x0, x1, mask0, mask1)
         return self._update(x0, s0, branch0, folded), self._update(x1, s1, branch1, folded)
 
     def single(self, x: torch.Tensor, encoding: torch.Tensor) -> torch.Tensor:
@@ -330,13 +364,20 @@ class Mixer(nn.Module):
         s = self.attention(x, encoding, None)
         if self.mamba is None:
             return self._update(x, s)
-        return self._update(x, s, self.mamba(x, None), self._first_linear_on_branch())
+        folded = self._first_linear_on_branch()
+        inputs = self.mamba.update_inputs([x], [s])
+        if inputs is not None:
+            return self._update_from(x, inputs[0], folded)
+        return self._update(x, s, self.mamba(x, None), folded)
 
     def _update(self, x, s, branch=None, folded=None) -> torch.Tensor:
         if branch is None:
             return x + self.ffn(torch.cat([x, s], -1))
-        weight, bias = folded
-        return x + self.ffn[1:](F.linear(torch.cat([x, s, branch], -1), weight, bias))
+        return self._update_from(x, torch.cat([x, s, branch], -1), folded)
+
+    def _update_from(self, x, inputs, folded) -> torch.Tensor:
+        """x + MLP(inputs), inputs = [x | s | Scan(f(x)) | f(x)], the first linear folded."""
+        return x + self.ffn[1:](F.linear(inputs, *folded))
 
     def _first_linear_on_branch(self) -> tuple[torch.Tensor, torch.Tensor]:
         """The MLP's first linear with `out_y` and `out_z` folded in: it reads [x | s | Scan(f(x))

@@ -122,7 +122,8 @@ def _load() -> ctypes.CDLL | None:
         )
         return None
     branch = library.mambaglue_mamba_branch
-    branch.argtypes = [ctypes.c_void_p] * 12 + [ctypes.c_long] * 6
+    pointer, size = ctypes.c_void_p, ctypes.c_long
+    branch.argtypes = [*[pointer] * 11, size, pointer, *[size] * 6, pointer, pointer, size]
     branch.restype = ctypes.c_int
     library.mambaglue_mamba_lanes.restype = ctypes.c_long
     for kind in ATTENTION_KINDS:
@@ -140,8 +141,9 @@ def _library() -> ctypes.CDLL | None:
 @functools.cache
 def mamba_branch():
     """The fused Mamba branch `f(u0, conv_w, conv_b, x_w, dt_w, dt_b, A2, D, start, length, out,
-    work, rows, segments, d, n, R, K) -> status` (see mamba_kernel.c), taking data pointers and
-    sizes, or None: fall back to PyTorch."""
+    stride, work, rows, segments, d, n, R, K, parallel, thread_num, threads) -> status` (see
+    mamba_kernel.c), taking data pointers, sizes and `openmp()`, or None: fall back to
+    PyTorch."""
     library = _library()
     return None if library is None else library.mambaglue_mamba_branch
 
@@ -161,6 +163,33 @@ def attention(kind: str | None = None):
             return kernel
     logger.info("no %s attention on this CPU: PyTorch's fp32 kernel runs", kind or "native")
     return None
+
+
+@functools.cache
+def openmp() -> tuple[int | None, int | None]:
+    """The addresses of `GOMP_parallel` and `omp_get_thread_num` in the GNU OpenMP runtime that
+    PyTorch's CPU threads run on, for the Mamba branch to split its sequences over those
+    threads; (None, None) where PyTorch runs on another (the branch then takes one thread)."""
+    import torch
+
+    if "OpenMP" not in torch.__config__.parallel_info():
+        return None, None
+    try:
+        with open("/proc/self/maps") as f:
+            loaded = {line.split()[-1] for line in f if "libgomp" in line.rsplit("/", 1)[-1]}
+    except OSError:
+        return None, None
+    torch_lib = str(Path(torch.__file__).parent / "lib")
+    for path in sorted(loaded, key=lambda p: not p.startswith(torch_lib)):  # torch's first
+        try:
+            runtime = ctypes.CDLL(path)
+            return tuple(
+                ctypes.cast(getattr(runtime, name), ctypes.c_void_p).value
+                for name in ("GOMP_parallel", "omp_get_thread_num")
+            )
+        except (OSError, AttributeError):
+            continue
+    return None, None
 
 
 VECTOR_UNITS = {16: "AVX-512", 8: "AVX2", 4: "SSE"}
@@ -186,5 +215,5 @@ def paths() -> str:
 
 def clear() -> None:
     """Forget the decisions: the next call builds or loads again (tests)."""
-    for cached in (_load, mamba_branch, attention):
+    for cached in (_load, mamba_branch, attention, openmp):
         cached.cache_clear()
