@@ -2,7 +2,8 @@
 # Issue 49's twin fine-tuning runs on a CPU, in the background and across sessions: MambaGlue-ALIKED
 # and its fair control (LightGlue-ALIKED) take turns of CHUNK minutes on one thread each, so both
 # stay at about the same step and one core is left free. Run again in a new session: each run
-# resumes from its checkpoint; a finished run (weights.pth) is skipped.
+# resumes from its checkpoint; a finished run (weights.pth) is skipped. CACHE_WORKERS processes
+# build the ALIKED feature cache the two share, before the first step (default 1).
 #   nohup bash scripts/finetune_aliked.sh > runs/finetune_aliked.log 2>&1 &
 set -euo pipefail
 cd "$(dirname "$0")/.."
@@ -15,7 +16,7 @@ while true; do
     [ -f "$out/weights.pth" ] && continue
     pending=1
     python -m mambaglue_loc.train --conf "configs/train/${preset}_aliked_ft.yaml" --output "$out" \
-      --resume --threads "$threads" --max_minutes "$chunk"
+      --resume --threads "$threads" --max_minutes "$chunk" --set cache_workers="${CACHE_WORKERS:-1}"
   done
   [ "$pending" -eq 0 ] && break
 done
