@@ -293,13 +293,20 @@ def run_model(net: MambaGlue, data: dict, device: str, precision: str) -> dict:
 
 def benchmark_device(device: str, inputs: dict, conf: dict) -> dict:
     """All rows for one device: per size, every preset x mode at fp32 and, at full depth, the
-    other precisions; then the branches alone."""
-    image_size = tuple(conf["image_size"])
+    other precisions; then the branches alone. The models are built outside inference mode, as
+    `match_features` builds them: their weights then keep the layouts derived from them
+    between calls (`kept_while_unchanged`)."""
     models, weights = {}, {}
     for preset in PRESETS:
         for mode in MODES:
             net, weights[preset] = build_model(preset, mode, conf["seed"], conf["features"])
             models[preset, mode] = net.to(device)
+    with torch.inference_mode():
+        return _measure(device, inputs, conf, models, weights)
+
+
+def _measure(device: str, inputs: dict, conf: dict, models: dict, weights: dict) -> dict:
+    image_size = tuple(conf["image_size"])
     precisions = usable_precisions(device, conf["precisions"])
     sync, rows = synchronizer(device), []
     for size, pair in tqdm(inputs.items(), desc=f"latency {device}"):
@@ -577,8 +584,7 @@ def run_benchmark(conf: dict, output: Path, command: str) -> Path:
         conf["sizes"], conf["seed"], conf["image_size"], conf["scene_conf"], features
     )
     for device in conf["devices"]:
-        with torch.inference_mode():
-            result = {**benchmark_device(device, inputs, conf), "features": features}
+        result = {**benchmark_device(device, inputs, conf), "features": features}
         section = section_name(device, features)
         plot_path = output.parent / PLOT_LINK.format(suffix=plot_suffix(section))
         plot(result, plot_path)

@@ -697,7 +697,7 @@ def main(argv: list[str] | None = None) -> dict:
     command = shlex.join(["python", "-m", "mambaglue_loc.benchmark.throughput", *argv])
     return run_benchmark(
         conf,
-        args.workdir,
+        args.workdir.resolve(),  # the workers of a baseline checkout run in its folder
         args.output,
         command,
         args.baseline,

@@ -78,9 +78,10 @@ def _native_attention(kernel, q, k, v, scale: float | None) -> torch.Tensor:
     q, k, v = (t.reshape(-1, t.shape[-2], d).contiguous() for t in (q, k, v))
     out = torch.empty_like(q)
     scale = d**-0.5 if scale is None else scale
-    status = kernel(
-        q.data_ptr(), k.data_ptr(), v.data_ptr(), out.data_ptr(), q.shape[0], m, n, d, scale
-    )
+    with torch.profiler.record_function("mambaglue::attention"):  # named in profiles
+        status = kernel(
+            q.data_ptr(), k.data_ptr(), v.data_ptr(), out.data_ptr(), q.shape[0], m, n, d, scale
+        )
     if status != 0:
         raise MemoryError(f"native attention failed (status {status}) on {q.shape[0]} x {m} x {n}")
     return out.view(*batch, m, d)

@@ -268,9 +268,10 @@ class MambaBranch(nn.Module):
         pointers = (u0, *self._native_weights(), torch.arange(b) * length, counts, out)
         sizes = (b * length, b, inner, n, self.dt_rank, K)
         threads = (*native.openmp(), torch.get_num_threads())  # the images on PyTorch's threads
-        status = kernel(
-            *(t.data_ptr() for t in pointers), out.stride(1), work.data_ptr(), *sizes, *threads
-        )
+        with torch.profiler.record_function("mambaglue::mamba_branch"):  # named in profiles
+            status = kernel(
+                *(t.data_ptr() for t in pointers), out.stride(1), work.data_ptr(), *sizes, *threads
+            )
         return status == 0
 
     def update_inputs(self, xs: list[torch.Tensor], ss: list[torch.Tensor]):
