@@ -103,8 +103,9 @@ def render(
         f"- peak: one 2,048³ fp32 matrix product here, same threads: **{peak:.0f} GFLOP/s**",
         "",
         f"{'Full depth' if mode == 'full' else 'Exit test and pruning'}, {size} keypoints per "
-        "image, per pair (profiled: the profiler's own cost inflates the small operations a "
-        "little).",
+        "image, per pair. Profiled: the profiler's own cost inflates the small operations a "
+        "little, and the presets run one after the other, not interleaved: read the shares "
+        "here, the ratio in the latency table.",
         "",
         "| operation | MambaGlue ms | LightGlue ms | MambaGlue GFLOP | LightGlue GFLOP "
         "| GFLOP/s (MambaGlue) | of peak |",
