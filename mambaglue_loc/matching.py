@@ -55,6 +55,23 @@ def check_features(matcher: str | dict, extractor: str | dict) -> None:
         )
 
 
+def matcher_for(matcher: str | dict, extractor: str | dict) -> dict:
+    """The matcher conf for the features of `extractor`. Our learned presets (`mambaglue`,
+    `lightglue`: weights trained here, none pinned) take the weights trained for those features,
+    e.g. `mambaglue` on ALIKED: weights/mambaglue_aliked.pth; a matcher pinned to weights of
+    other features (LightGlue's released ones) is refused, as `check_features` does."""
+    from .matchers.learned import require_weights
+
+    conf = resolve("matchers", matcher)
+    model, features = conf["model"], features_of(extractor)
+    if model.get("name") == "learned" and model.get("weights") is None:
+        model["features"] = features
+        if not model.get("allow_random_weights"):
+            require_weights(model["preset"], features)  # before any work, not at matching
+    check_features(conf, extractor)
+    return conf
+
+
 def features_of(extractor: str | dict) -> str:
     """The features family ("sift", "aliked", "disk") of an extractor preset name or conf: what
     a learned matcher's weights must have been trained for."""

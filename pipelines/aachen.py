@@ -36,8 +36,8 @@ from mambaglue_loc.io import (
     read_model,
 )
 from mambaglue_loc.lock import locked
-from mambaglue_loc.matching import check_features, match_features
 from mambaglue_loc.matching import confs as matcher_confs
+from mambaglue_loc.matching import match_features, matcher_for
 from mambaglue_loc.presets import load_preset, merge
 from pipelines.timings import record_timings, timed
 
@@ -108,7 +108,7 @@ def _run(
         raise InputError(f"Unknown matcher {matcher!r}; presets: {sorted(matcher_confs)}")
     if conf["extractor"] not in extractor_confs:
         raise InputError(f"Unknown extractor {conf['extractor']!r}: {sorted(extractor_confs)}")
-    check_features(matcher, conf["extractor"])
+    conf["matching"] = matcher_for(matcher, conf["extractor"])  # e.g. mambaglue's ALIKED weights
     outputs = Path(outputs if outputs is not None else conf["outputs"])
     outputs.mkdir(parents=True, exist_ok=True)
     timings: dict[str, float] = {}
@@ -176,7 +176,11 @@ def _run_steps(
             )
     with timed("database matching", timings):
         sfm_matches = match_features(
-            matcher, sfm_pairs, features_path, matches=outputs / f"matches-db_{tag}.h5", **spread
+            conf["matching"],
+            sfm_pairs,
+            features_path,
+            matches=outputs / f"matches-db_{tag}.h5",
+            **spread,
         )
     with timed("triangulation", timings):
         triangulation.main(
@@ -200,7 +204,11 @@ def _run_steps(
             )
     with timed("query matching", timings):
         loc_matches = match_features(
-            matcher, loc_pairs, features_path, matches=outputs / f"matches-query_{tag}.h5", **spread
+            conf["matching"],
+            loc_pairs,
+            features_path,
+            matches=outputs / f"matches-query_{tag}.h5",
+            **spread,
         )
     with timed("localization", timings):
         localization.main(

@@ -28,8 +28,8 @@ from mambaglue_loc.errors import InputError, MissingInputError
 from mambaglue_loc.extraction import IMAGE_EXTENSIONS, extract_features
 from mambaglue_loc.extraction import confs as extractor_confs
 from mambaglue_loc.io import parse_pairs, parse_queries_with_intrinsics, write_text_atomic
-from mambaglue_loc.matching import check_features, default_matcher, match_features
 from mambaglue_loc.matching import confs as matcher_confs
+from mambaglue_loc.matching import default_matcher, match_features, matcher_for
 from mambaglue_loc.presets import load_preset, merge
 from pipelines.timings import record_timings, timed
 
@@ -216,7 +216,7 @@ def run(
         conf["matcher"] = default_matcher(conf["extractor"])
     if conf["matcher"] not in matcher_confs:
         raise InputError(f"Unknown matcher {conf['matcher']!r}; presets: {sorted(matcher_confs)}")
-    check_features(conf["matcher"], conf["extractor"])
+    matching_conf = matcher_for(conf["matcher"], conf["extractor"])
     if conf["pairs"] not in PAIRS_MODES:
         raise InputError(f"Unknown pairs mode {conf['pairs']!r}: {PAIRS_MODES}")
     if ground_truth is not None and not Path(ground_truth).is_file():
@@ -264,7 +264,7 @@ def run(
                 )
     with timed("matching", timings):
         sfm_matches = match_features(
-            conf["matcher"], sfm_pairs, features, matches=outputs / f"matches_{tag}_{pairs_tag}.h5"
+            matching_conf, sfm_pairs, features, matches=outputs / f"matches_{tag}_{pairs_tag}.h5"
         )
     with timed("reconstruction", timings):
         triangulation.reconstruct(
@@ -325,7 +325,7 @@ def run(
                 )
         with timed("query matching", timings):
             loc_matches = match_features(
-                conf["matcher"],
+                matching_conf,
                 loc_pairs,
                 query_features,
                 features_ref=features,

@@ -94,3 +94,17 @@ def test_user_error_exits_2_and_a_bug_keeps_its_traceback(capsys):
     with pytest.raises(SystemExit) as exit_:
         cli.run(lambda argv: 1, [])  # check's "problems found"
     assert exit_.value.code == 1
+
+
+def test_matcher_without_weights_for_the_features(tmp_path):
+    """`--extractor aliked --matcher mambaglue` before MambaGlue's ALIKED weights are shipped: one
+    line that names the recipe, before anything is written."""
+    from mambaglue_loc.models.mambaglue import WEIGHTS_DIR
+
+    if (WEIGHTS_DIR / "mambaglue_aliked.pth").exists():
+        pytest.skip("MambaGlue's ALIKED weights are shipped")
+    done = _run("pipelines.aachen", "--extractor", "aliked", "--matcher", "mambaglue",
+                "--outputs", str(tmp_path / "outputs"))  # fmt: skip
+    line = _one_line(done)
+    assert "no trained weights for aliked features" in line and "mambaglue_aliked_ft.yaml" in line
+    assert not (tmp_path / "outputs").exists()

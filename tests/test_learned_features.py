@@ -144,6 +144,35 @@ def test_matcher_must_fit_the_features():
         check_features("aliked+lightglue", "sift")
 
 
+def test_our_presets_take_the_weights_trained_for_the_features(photos, tmp_path, monkeypatch):
+    """`--extractor aliked --matcher mambaglue`: our presets follow the extractor's features
+    (weights/mambaglue_aliked.pth); without those weights the error names the recipe, with them
+    (here an exported MambaGlue started from the released LightGlue) they match."""
+    from mambaglue_loc.errors import MissingInputError
+    from mambaglue_loc.matching import matcher_for
+    from mambaglue_loc.models import mambaglue
+    from mambaglue_loc.train.trainer import export_weights
+
+    assert matcher_for("aliked+lightglue", "aliked")["model"]["weights"].startswith("released:")
+    with pytest.raises(ValueError, match="for aliked features, not sift"):
+        matcher_for("aliked+lightglue", "sift")
+    monkeypatch.setattr(mambaglue, "WEIGHTS_DIR", tmp_path)
+    with pytest.raises(MissingInputError, match="mambaglue_aliked_ft.yaml"):
+        matcher_for("mambaglue", "aliked")
+    net = MambaGlue.untrained("aliked")
+    net.start_from_lightglue(read_released_lightglue("aliked_lightglue")["model"])
+    export_weights(net, tmp_path / "mambaglue_aliked.pth")
+    conf = matcher_for("mambaglue", "aliked")
+    assert conf["model"]["features"] == "aliked" and conf["model"]["preset"] == "mambaglue"
+    folder, pairs = photos
+    features = extract_features("aliked", folder, tmp_path)
+    ours = match_features(conf, pairs[:1], features, tmp_path)
+    released_ = match_features("aliked+lightglue", pairs[:1], features, tmp_path)
+    assert ours != released_
+    m_ours, m_released = (io.read_matches(path, *pairs[0])[0] for path in (ours, released_))
+    assert len(m_ours) > 100 and np.array_equal(m_ours, m_released)  # its step 0 is LightGlue's
+
+
 def test_sfm_defaults_to_aliked_and_released_lightglue(tmp_path):
     """pipelines.sfm on rendered photos with its defaults: every photo registered."""
     root = render_photos(tmp_path / "photos", 6, seed=1)

@@ -187,11 +187,11 @@ def test_sift_caches_keep_their_names():
 
 def test_aliked_and_released_lightglue_on_quick_homographies_and_poses(tmp_path):
     """The --quick sizes with ALIKED features and LightGlue's released ALIKED weights: the
-    features are ALIKED's (no scales/oris, the budget kept), the matches mostly right; a SIFT
-    matcher on them is refused before any work."""
+    features are ALIKED's (no scales/oris, the budget kept), the matches mostly right; MambaGlue
+    without shipped ALIKED weights is refused before any work, naming its recipe."""
     torch.manual_seed(0)
     photos, cache = paper.quick_photos(tmp_path / "photos"), tmp_path / "cache"
-    with pytest.raises(ValueError, match="weights for sift features, not aliked"):
+    with pytest.raises(ValueError, match="no trained weights for aliked.*mambaglue_aliked_ft"):
         ev.evaluate(["mambaglue"], tmp_path / "no.md", photo_dirs=photos, cache_dir=cache,
                     extractor="aliked")  # fmt: skip
     assert not cache.exists()

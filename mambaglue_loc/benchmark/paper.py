@@ -300,7 +300,7 @@ def pose_section(size: dict, work: Path) -> dict:
         variants = [
             (variant_label(label, matcher, variant), c)
             for matcher, label in matchers
-            for variant, c in ev.matcher_variants([matcher])
+            for variant, c in ev.matcher_variants([matcher], extractor=extractor)
         ]
         for condition, rows in pose.evaluate_matchers(variants, pairs, conf_x).items():
             rows = {label: {**row, "extractor": extractor} for label, row in rows.items()}

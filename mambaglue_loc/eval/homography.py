@@ -397,20 +397,27 @@ def exit_test_cost(
 # ---------------------------------------------------------------------------------------------
 # Matchers, as the pipeline builds and calls them
 # ---------------------------------------------------------------------------------------------
-def matcher_conf(name: str) -> dict:
-    """A copy of the matching preset `name`; an unknown name is a ValueError listing the presets."""
+def matcher_conf(name: str, extractor: str | None = None) -> dict:
+    """A copy of the matching preset `name`, for the features of `extractor` where given
+    (`matching.matcher_for`: our presets take the weights of those features, others must fit
+    them); an unknown name is a ValueError listing the presets."""
     if name not in matching.confs:
         raise ValueError(f"Unknown matcher preset {name!r}; known: {sorted(matching.confs)}")
+    if extractor is not None:
+        return matching.matcher_for(name, extractor)
     return copy.deepcopy(matching.confs[name])
 
 
 def matcher_variants(
-    names: list[str], random_weights: bool = False, full_depth: bool = True
+    names: list[str],
+    random_weights: bool = False,
+    full_depth: bool = True,
+    extractor: str | None = None,
 ) -> list[tuple[str, dict]]:
     """(row label, matching conf) for each preset; learned presets also at full depth."""
     variants = []
     for name in names:
-        conf = matcher_conf(name)
+        conf = matcher_conf(name, extractor)
         if conf["model"]["name"] != "learned":
             variants.append((name, conf))
             continue
@@ -632,12 +639,11 @@ def evaluate(
     if ransac_seeds < 1:
         raise ValueError(f"ransac_seeds must be positive, got {ransac_seeds}")
     for name in matchers:  # before any work: weights for other features would match badly
-        matcher_conf(name)  # an unknown preset is named with the known ones
-        matching.check_features(name, extractor)
+        matcher_conf(name, extractor)  # an unknown preset is named with the known ones
     conf = load_conf(train_conf)
     seed = conf["seed"] + SEED_OFFSET if seed is None else seed
     cache_dir = Path(conf["cache_dir"] if cache_dir is None else cache_dir)
-    variants = matcher_variants(matchers, random_weights, full_depth)
+    variants = matcher_variants(matchers, random_weights, full_depth, extractor)
     results, exit_test, photos = {}, {}, {}
     for condition in CONDITIONS:
         _, pairs, photos = held_out_pairs(

@@ -35,7 +35,7 @@ import cv2
 import numpy as np
 from tqdm import tqdm
 
-from .. import io, matching
+from .. import io
 from ..train.data import DataExtractor, extract, extractor_of, extractor_tag, without_extractor
 from ..train.ground_truth import _project_with_depth
 from . import homography as ev
@@ -374,10 +374,10 @@ def evaluate(
     conf = dict(confs[conf]) if isinstance(conf, str) else dict(conf)
     if extractor is not None:
         conf["extractor"] = extractor
-    for name in matchers:  # before any rendering: weights for other features match badly
-        matching.check_features(name, extractor_of(conf))
+    # before any rendering: weights for other features would match badly
+    variants = ev.matcher_variants(matchers, full_depth=full_depth, extractor=extractor_of(conf))
     pairs = pose_pairs(conf, cache_dir)
-    results = evaluate_matchers(ev.matcher_variants(matchers, full_depth=full_depth), pairs, conf)
+    results = evaluate_matchers(variants, pairs, conf)
     report = {
         "command": command,
         "conf": conf,

@@ -23,13 +23,33 @@ from collections.abc import Mapping, Sequence
 import numpy as np
 import torch
 
+from ..errors import MissingInputError
+from ..models import mambaglue
 from ..models.mambaglue import PRESETS
 from ..precision import autocast
-from ..released import MissingWeightsError
+from ..presets import CONFIG_DIR
 
 logger = logging.getLogger(__name__)
 
+TRAIN_CONFS = CONFIG_DIR / "train"
 IMAGE_KEYS = ("keypoints", "descriptors", "image_size", "scales", "oris")  # what the model reads
+
+
+def require_weights(preset: str, features: str) -> None:
+    """Fail, before any work, where the weights of `preset` for `features` are not shipped
+    (mambaglue_loc/weights/<preset>_<features>.pth), naming the training conf that makes them."""
+    if (mambaglue.WEIGHTS_DIR / f"{preset}_{features}.pth").exists():
+        return
+    recipes = sorted(TRAIN_CONFS.glob(f"{preset}_{features}*.yaml"))
+    how = (
+        f"train them with `python -m mambaglue_loc.train --conf configs/train/{recipes[0].name}`"
+        if recipes
+        else "no training conf here makes them"
+    )
+    raise MissingInputError(
+        f"The {preset} matcher has no trained weights for {features} features yet "
+        f"({mambaglue.WEIGHTS_DIR / f'{preset}_{features}.pth'} is absent): {how}"
+    )
 
 
 class LearnedMatcher(torch.nn.Module):
@@ -62,17 +82,9 @@ class LearnedMatcher(torch.nn.Module):
         else:
             if conf["weights"] is not None:
                 model_conf["weights"] = conf["weights"]
-            try:
-                self.net = cls(features=conf["features"], **model_conf)
-            except MissingWeightsError:
-                raise  # released weights: it says which package to install
-            except FileNotFoundError as error:
-                raise FileNotFoundError(
-                    f"The {conf['preset']} matcher has no trained weights for "
-                    f"{conf['features']!r} features yet ({error}). Train them with "
-                    f"`python -m mambaglue_loc.train --conf configs/train/"
-                    f"{conf['preset']}_{conf['features']}.yaml`."
-                ) from None
+            else:
+                require_weights(conf["preset"], conf["features"])
+            self.net = cls(features=conf["features"], **model_conf)
         autocast("cpu", conf["precision"])  # validates the option now, not at the first pair
         self.net.eval()
         self.descriptor_dim = self.net.conf["input_dim"]

@@ -25,6 +25,7 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
+from ..errors import MissingInputError
 from ..io import load_torch_file
 from . import native
 from .attention import attention
@@ -766,7 +767,7 @@ class MambaGlue(nn.Module):
         if not path.suffix:
             path = WEIGHTS_DIR / f"{weights}.pth"
         if not path.exists():
-            raise FileNotFoundError(
+            raise MissingInputError(
                 f"No weights at {path}. Shipped weights live in {WEIGHTS_DIR}; train new ones with "
                 "`python -m mambaglue_loc.train`, or pass weights=None for an untrained model."
             )
