@@ -73,6 +73,8 @@ def run(
     conf = merge(load_preset("pipelines", "aachen"), options.get("conf"))
     if dataset is not None:
         find_reference_model(Path(dataset))  # a wrong folder fails before any output
+    if matcher in matcher_confs:  # so does a matcher without weights for the features
+        matcher_for(matcher, options.get("extractor") or conf["extractor"])
     outputs = Path(outputs if outputs is not None else conf["outputs"])
     outputs.mkdir(parents=True, exist_ok=True)
     with locked(outputs):
