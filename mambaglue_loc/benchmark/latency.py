@@ -389,8 +389,7 @@ def machine_info(device: str, features: str = "sift") -> dict[str, str]:
         f"{size['num_heads']} heads",
         "CPU": cpu_model(),
         "CPU flags": cpu_flags(),
-        "CPU paths": f"{native.paths()}; PyTorch's kernels: "
-        f"{torch.backends.cpu.get_cpu_capability()}",
+        "CPU paths": cpu_paths(),
         "CPU threads (torch)": str(torch.get_num_threads()),
         "native CPU bf16 (AMX / AVX-512-BF16)": "yes" if cpu_has_bf16() else "no",
         "torch": torch.__version__,
@@ -401,15 +400,20 @@ def machine_info(device: str, features: str = "sift") -> dict[str, str]:
     return info
 
 
+def cpu_paths() -> str:
+    """Which kernels run: ours (`native.paths`) and PyTorch's CPU capability."""
+    return f"{native.paths()}; PyTorch's kernels: {torch.backends.cpu.get_cpu_capability()}"
+
+
 def cpu_flags() -> str:
-    """The vector instruction sets of this CPU that the kernels care about."""
+    """The vector and matrix instruction sets of this CPU that the kernels care about."""
     try:
         with open("/proc/cpuinfo") as f:
             lines = (line for line in f if line.startswith("flags"))
             flags = next(lines, ":").split(":", 1)[1].split()
     except OSError:
         flags = []
-    wanted = ("avx2", "avx512f", "avx512_vnni", "avx512_bf16", "amx_bf16")
+    wanted = ("avx2", "fma", "avx512f", "avx512_vnni", "avx512_bf16", "amx_bf16", "amx_tile")
     return " ".join(flag for flag in wanted if flag in flags) or platform.machine()
 
 

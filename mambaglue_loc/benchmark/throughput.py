@@ -23,7 +23,6 @@ checkout's commit), so an interrupted run resumes; the report is rebuilt from al
 from __future__ import annotations
 
 import argparse
-import contextlib
 import hashlib
 import inspect
 import json
@@ -46,7 +45,7 @@ from ..presets import load_preset
 from ..synthetic import confs as scene_confs
 from ..synthetic import default_conf as default_scene_conf
 from ..synthetic import generate_scene
-from .latency import cpu_model
+from .latency import cpu_flags, cpu_model, cpu_paths
 
 logger = logging.getLogger(__name__)
 
@@ -474,17 +473,12 @@ def section_pipeline(conf: dict, workdir: Path, results: Results, checkouts: dic
 # Report.
 # ---------------------------------------------------------------------------------------------
 def machine() -> dict[str, str]:
-    """CPU model, the vector/matrix flags that matter for torch, cores, load, date."""
-    flags: set[str] = set()
-    with contextlib.suppress(OSError):
-        for line in Path("/proc/cpuinfo").read_text().splitlines():
-            if line.startswith("flags"):
-                flags = set(line.split(":", 1)[1].split())
-                break
-    wanted = ["avx2", "fma", "avx512f", "avx512_vnni", "avx512_bf16", "amx_bf16", "amx_tile"]
+    """CPU model, the vector/matrix flags that matter for torch, the kernels this checkout runs,
+    cores, load, date."""
     return {
         "CPU": cpu_model(),
-        "flags": " ".join(f for f in wanted if f in flags) or "none of " + " ".join(wanted),
+        "flags": cpu_flags(),
+        "CPU paths (this checkout)": cpu_paths(),
         "cores": str(os.cpu_count()),
         "python": platform.python_version(),
         "load average (1 min) at start": f"{os.getloadavg()[0]:.1f}",
