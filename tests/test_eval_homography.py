@@ -85,13 +85,13 @@ def test_seed_mean_auc_averages_the_seeds():
     assert per_seed[0] != pytest.approx(per_seed[1])  # the test would not see a mix-up
 
 
-def test_exit_test_cost_paired_bootstrap():
+def test_paired_difference_bootstrap():
     rng = np.random.default_rng(0)
     full = [
         {"precision": p, "robust_errors": [e, e + s]}
         for p, e, s in zip(rng.random(60), rng.random(60) * 8, rng.random(60), strict=True)
     ]
-    same = ev.exit_test_cost(full, full, samples=200)
+    same = ev.paired_difference(full, full, samples=200)
     for name in ("precision", "robust_auc@5px"):
         assert same[name] == {"delta": 0.0, "interval": [0.0, 0.0]}
     # exit worse on every pair: 10 points of precision less, each corner error 1 px larger
@@ -99,7 +99,7 @@ def test_exit_test_cost_paired_bootstrap():
         {"precision": r["precision"] - 0.1, "robust_errors": [e + 1 for e in r["robust_errors"]]}
         for r in full
     ]
-    cost = ev.exit_test_cost(worse, full, samples=200)
+    cost = ev.paired_difference(worse, full, samples=200)
     assert cost["precision"]["delta"] == pytest.approx(-10.0)
     auc = cost["robust_auc@5px"]
     assert auc["interval"][0] <= auc["delta"] <= auc["interval"][1] < 0
@@ -110,10 +110,10 @@ def test_exit_test_cost_paired_bootstrap():
     assert auc["delta"] == pytest.approx(100 * (expected[0] - expected[1]))
     # a noisy difference that favours neither: the interval straddles zero
     noisy = [{**r, "robust_errors": list(rng.random(2) * 8)} for r in full]  # same spread
-    low, high = ev.exit_test_cost(noisy, full, samples=200)["robust_auc@5px"]["interval"]
+    low, high = ev.paired_difference(noisy, full, samples=200)["robust_auc@5px"]["interval"]
     assert low < 0 < high
     with pytest.raises(ValueError, match="same"):
-        ev.exit_test_cost(full[:10], full)
+        ev.paired_difference(full[:10], full)
 
 
 def test_write_section_replaces_only_the_marked_part(tmp_path):
@@ -196,6 +196,7 @@ def test_command_end_to_end(tmp_path, monkeypatch):
         "--cache_dir", str(tmp_path / "cache"),
         "--output", str(output),
         "--random_weights",
+        "--compare", "mambaglue:nn-ratio",
     ]  # fmt: skip
     assert ev.main(argv) == output
     text = output.read_text()
@@ -214,6 +215,12 @@ def test_command_end_to_end(tmp_path, monkeypatch):
         cost = report["exit_test"][condition]["mambaglue"]["robust_auc@5px"]
         assert cost["interval"][0] <= cost["delta"] <= cost["interval"][1]
         assert list(report["exit_test"][condition]) == ["mambaglue"]
+        delta = report["comparisons"][condition]["mambaglue − nn-ratio"]["precision"]
+        expected = rows["mambaglue"]["precision"] - rows["nn-ratio"]["precision"]
+        assert delta["delta"] == pytest.approx(expected, abs=1e-6)
+    assert "**Matchers against each other**" in text and "| mambaglue − nn-ratio | day |" in text
+    with pytest.raises(ValueError, match="Cannot compare"):
+        ev.main([*argv[:-1], "mambaglue:nope"])
     caches = sorted((tmp_path / "cache").glob("homography-eval-*.h5"))
     assert [p.name.split("-")[2] for p in caches] == ["day", "night"]
     with h5py.File(caches[0], "r") as f:  # plain h5py reads the cache

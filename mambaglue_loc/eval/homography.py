@@ -36,6 +36,7 @@ import torch
 from tqdm import tqdm
 
 from .. import io, matching
+from ..errors import InputError
 from ..geometry import corner_error, estimate_homography, warp_points
 from ..matchers import get_matcher
 from ..presets import CONFIG_DIR, merge
@@ -364,17 +365,17 @@ def summarize(records: list[dict]) -> dict:
     return out
 
 
-def exit_test_cost(
-    with_exit: list[dict], full: list[dict], seed: int = 0, samples: int = BOOTSTRAP_SAMPLES
+def paired_difference(
+    first: list[dict], second: list[dict], seed: int = 0, samples: int = BOOTSTRAP_SAMPLES
 ) -> dict:
-    """What the exit test costs against full depth on the same pairs: the differences in
-    precision and robust AUC@5px (exit minus full, in points; the AUC a mean over the records'
-    RANSAC seeds) with 95% intervals of a paired bootstrap over pairs, so a difference can be
-    told from the spread of the draw."""
-    if len(with_exit) != len(full) or not with_exit:
-        raise ValueError("exit_test_cost needs the same, non-empty list of pairs for both rows")
-    precision = np.array([[r["precision"] for r in rows] for rows in (with_exit, full)])
-    errors = np.array([[r["robust_errors"] for r in rows] for rows in (with_exit, full)])
+    """One row minus another on the same pairs (the exit test minus full depth; a matcher
+    minus another): the differences in precision and robust AUC@5px (in points; the AUC a
+    mean over the records' RANSAC seeds) with 95% intervals of a paired bootstrap over pairs,
+    so a difference can be told from the spread of the draw."""
+    if len(first) != len(second) or not first:
+        raise ValueError("paired_difference needs the same, non-empty list of pairs for both rows")
+    precision = np.array([[r["precision"] for r in rows] for rows in (first, second)])
+    errors = np.array([[r["robust_errors"] for r in rows] for rows in (first, second)])
     t = max(AUC_PX)
 
     def deltas(index: np.ndarray) -> tuple[float, float]:
@@ -384,7 +385,7 @@ def exit_test_cost(
         )
 
     rng = np.random.default_rng(seed)
-    n = len(with_exit)
+    n = len(first)
     boot = np.array([deltas(rng.integers(0, n, n)) for _ in range(samples)])
     point = deltas(np.arange(n))
     out = {}
@@ -547,7 +548,34 @@ def markdown_tables(report: dict) -> str:
                 f"| {label} | " + " | ".join(cells) + f" | {layers} | {_fmt(m['ms_per_pair'])} |"
             )
     lines += _exit_test_table(report)
+    lines += _comparison_table(report)
     return "\n".join(lines) + "\n"
+
+
+def _comparison_table(report: dict) -> list[str]:
+    """Each asked-for matcher minus another, per condition, with bootstrap intervals."""
+    rows = [
+        (condition, pair, delta)
+        for condition, deltas in report.get("comparisons", {}).items()
+        for pair, delta in deltas.items()
+    ]
+    if not rows:
+        return []
+    lines = [
+        "",
+        f"**Matchers against each other** (the first minus the second, points, same pairs; 95% "
+        f"interval of a paired bootstrap over pairs, {report['bootstrap_samples']} samples)",
+        "",
+        "| first − second | condition | Δ PR@3px [95%] | Δ AUC@5px [95%] |",
+        "|---|---|---|---|",
+    ]
+    for condition, pair, delta in rows:
+        cells = [
+            f"{c['delta']:+.1f} [{c['interval'][0]:+.1f}, {c['interval'][1]:+.1f}]"
+            for c in (delta["precision"], delta["robust_auc@5px"])
+        ]
+        lines.append(f"| {pair} | {condition} | " + " | ".join(cells) + " |")
+    return lines
 
 
 def _exit_test_table(report: dict) -> list[str]:
@@ -628,9 +656,12 @@ def evaluate(
     full_depth: bool = True,
     command: str = "",
     extractor: str = DEFAULT_EXTRACTOR,
+    compare: list[tuple[str, str]] = (),
 ) -> Path:
     """Evaluate `matchers` (preset names) on both conditions with the features of `extractor`
-    (a learned matcher must have weights for them); writes the tables into `output`
+    (a learned matcher must have weights for them), and each (first, second) row label of
+    `compare` against each other (e.g. ("mambaglue", "aliked+lightglue")); writes the tables
+    into `output`
     (markdown, between markers) and every number into `output` with suffix .json."""
     if estimator not in ("pycolmap", "opencv"):
         raise ValueError(f"Unknown robust estimator {estimator!r} (pycolmap | opencv)")
@@ -644,7 +675,11 @@ def evaluate(
     seed = conf["seed"] + SEED_OFFSET if seed is None else seed
     cache_dir = Path(conf["cache_dir"] if cache_dir is None else cache_dir)
     variants = matcher_variants(matchers, random_weights, full_depth, extractor)
-    results, exit_test, photos = {}, {}, {}
+    labels = [label for label, _ in variants]
+    for pair in compare:
+        if len(pair) != 2 or not set(pair) <= set(labels):
+            raise InputError(f"Cannot compare {pair!r}: the rows are {labels}")
+    results, exit_test, comparisons, photos = {}, {}, {}, {}
     for condition in CONDITIONS:
         _, pairs, photos = held_out_pairs(
             conf, condition, seed, num_pairs, max_keypoints, photo_dirs, cache_dir, extractor
@@ -659,8 +694,12 @@ def evaluate(
             logger.info("%s %s: %s", condition, label, json.dumps(_json_ready(summary)))
         for label in records:
             if label + FULL_DEPTH_SUFFIX in records:
-                cost = exit_test_cost(records[label], records[label + FULL_DEPTH_SUFFIX], seed)
+                cost = paired_difference(records[label], records[label + FULL_DEPTH_SUFFIX], seed)
                 exit_test[condition][label] = cost
+        comparisons[condition] = {
+            f"{first} − {second}": paired_difference(records[first], records[second], seed)
+            for first, second in compare
+        }
     report = {
         "command": command,
         "num_pairs": num_pairs,
@@ -680,6 +719,7 @@ def evaluate(
         "matchers": {label: c for label, c in variants},
         "results": results,
         "exit_test": exit_test,
+        "comparisons": comparisons,
         "bootstrap_samples": BOOTSTRAP_SAMPLES,
     }
     tables = markdown_tables(report)
@@ -752,7 +792,15 @@ def main(argv: list[str] | None = None) -> Path:
         help="also run learned presets without exit test and pruning",
     )
     parser.add_argument("--threads", type=int, default=None, help="torch CPU threads")
+    parser.add_argument(
+        "--compare",
+        nargs="*",
+        default=[],
+        metavar="FIRST:SECOND",
+        help="rows to set against each other, e.g. mambaglue:aliked+lightglue",
+    )
     args = parser.parse_args(argv)
+    compare = [tuple(pair.split(":")) for pair in args.compare]
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(levelname)s %(message)s")
     if args.threads:
         torch.set_num_threads(args.threads)
@@ -773,6 +821,7 @@ def main(argv: list[str] | None = None) -> Path:
         full_depth=args.full_depth,
         command=shlex.join(["python", "-m", "mambaglue_loc.eval.homography", *raw]),
         extractor=args.extractor,
+        compare=compare,
     )
 
 
