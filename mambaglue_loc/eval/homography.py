@@ -555,58 +555,49 @@ def markdown_tables(report: dict) -> str:
 def _comparison_table(report: dict) -> list[str]:
     """Each asked-for matcher minus another, per condition, with bootstrap intervals."""
     rows = [
-        (condition, pair, delta)
+        f"| {pair} | {condition} | {_delta_cells(delta)} |"
         for condition, deltas in report.get("comparisons", {}).items()
         for pair, delta in deltas.items()
     ]
-    if not rows:
-        return []
-    lines = [
-        "",
-        f"**Matchers against each other** (the first minus the second, points, same pairs; 95% "
-        f"interval of a paired bootstrap over pairs, {report['bootstrap_samples']} samples)",
-        "",
+    title = "**Matchers against each other** (the first minus the second"
+    header = [
         "| first − second | condition | Δ PR@3px [95%] | Δ AUC@5px [95%] |",
         "|---|---|---|---|",
     ]
-    for condition, pair, delta in rows:
-        cells = [
-            f"{c['delta']:+.1f} [{c['interval'][0]:+.1f}, {c['interval'][1]:+.1f}]"
-            for c in (delta["precision"], delta["robust_auc@5px"])
-        ]
-        lines.append(f"| {pair} | {condition} | " + " | ".join(cells) + " |")
-    return lines
+    return _bootstrap_table(report, title, header, rows)
 
 
 def _exit_test_table(report: dict) -> list[str]:
     """Exit test minus full depth, per learned preset and condition, with bootstrap intervals."""
-    rows = [
-        (condition, label, cost)
-        for condition, costs in report.get("exit_test", {}).items()
-        for label, cost in costs.items()
-    ]
-    if not rows:
-        return []
-    lines = [
-        "",
-        f"**Exit test against full depth** (exit minus full depth, points, same pairs; 95% "
-        f"interval of a paired bootstrap over pairs, {report['bootstrap_samples']} samples)",
-        "",
+    rows = []
+    for condition, costs in report.get("exit_test", {}).items():
+        for label, cost in costs.items():
+            m = report["results"][condition][label]
+            layers = f"{m['layers']:.2f} / {m['n_layers']}"
+            rows.append(f"| {label} | {condition} | {layers} | {_delta_cells(cost)} |")
+    title = "**Exit test against full depth** (exit minus full depth"
+    header = [
         "| matcher | condition | layers | Δ PR@3px [95%] | Δ AUC@5px [95%] |",
         "|---|---|---:|---|---|",
     ]
-    for condition, label, cost in rows:
-        m = report["results"][condition][label]
-        cells = [
-            f"{c['delta']:+.1f} [{c['interval'][0]:+.1f}, {c['interval'][1]:+.1f}]"
-            for c in (cost["precision"], cost["robust_auc@5px"])
-        ]
-        lines.append(
-            f"| {label} | {condition} | {m['layers']:.2f} / {m['n_layers']} | "
-            + " | ".join(cells)
-            + " |"
-        )
-    return lines
+    return _bootstrap_table(report, title, header, rows)
+
+
+def _bootstrap_table(report: dict, title: str, header: list[str], rows: list[str]) -> list[str]:
+    if not rows:
+        return []
+    note = (
+        f"{title}, points, same pairs; 95% interval of a paired bootstrap over pairs, "
+        f"{report['bootstrap_samples']} samples)"
+    )
+    return ["", note, "", *header, *rows]
+
+
+def _delta_cells(delta: dict) -> str:
+    return " | ".join(
+        f"{c['delta']:+.1f} [{c['interval'][0]:+.1f}, {c['interval'][1]:+.1f}]"
+        for c in (delta["precision"], delta["robust_auc@5px"])
+    )
 
 
 def write_section(
