@@ -133,7 +133,8 @@ def test_report_states_the_ratio_at_1024():
     }
     text = latency.render_report(result, "python -m x", {"CPU": "test"})
     assert "MambaGlue / LightGlue at 1024 keypoints, full depth, fp32, cpu: 1.05×" in text
-    assert "**random**" in text and "n/a" in text and "images/latency.png" in text
+    plot = f"images/latency{latency.plot_suffix(latency.section_name('cpu', 'sift'))}.png"
+    assert "**random**" in text and "n/a" in text and plot in text
 
 
 def test_end_to_end_tiny(tmp_path):
@@ -148,9 +149,11 @@ def test_end_to_end_tiny(tmp_path):
     }
     output = latency.run_benchmark(conf, tmp_path / "docs" / "latency.md", "python -m test")
     text = output.read_text()
-    assert "<!-- latency:cpu:begin -->" in text and "| 24 | exit |" in text
+    section = latency.section_name("cpu", "sift")
+    assert f"<!-- latency:{section}:begin -->" in text and "| 24 | exit |" in text
     assert "Command: `python -m test`" in text and "no ratio at 1024" in text
-    assert (tmp_path / "docs" / "images" / "latency.png").stat().st_size > 1000
+    plot = f"latency{latency.plot_suffix(section)}.png"
+    assert (tmp_path / "docs" / "images" / plot).stat().st_size > 1000
 
 
 def test_end_to_end_tiny_at_the_papers_size(tmp_path):
@@ -169,7 +172,27 @@ def test_end_to_end_tiny_at_the_papers_size(tmp_path):
     }
     output = latency.run_benchmark(conf, tmp_path / "latency.md", "python -m test")
     text = output.read_text()
-    assert "<!-- latency:cpu:aliked:begin -->" in text and "| 16 | full |" in text
+    section = latency.section_name("cpu", "aliked")
+    assert f"<!-- latency:{section}:begin -->" in text and "| 16 | full |" in text
     assert "aliked: d 256, 9 layers, 4 heads" in text and "- CPU paths: " in text
     assert latency.RELEASED_START in text
-    assert (tmp_path / "images" / "latency_cpu_aliked.png").exists()
+    assert (tmp_path / "images" / f"latency{latency.plot_suffix(section)}.png").exists()
+
+
+@pytest.mark.parametrize(
+    ("flags", "march", "section"),
+    [
+        ("avx2 fma avx512f", None, "cpu:aliked"),
+        ("avx2 fma", None, "cpu:aliked:avx2"),
+        ("avx2 fma avx512f", "x86-64-v3", "cpu:aliked:x86-64-v3"),
+    ],
+)
+def test_each_cpu_kind_has_its_own_section(monkeypatch, flags, march, section):
+    """An AVX2-only machine's figures go beside the AVX-512 ones, not over them."""
+    monkeypatch.setattr(latency, "cpu_flags", lambda: flags)
+    if march:
+        monkeypatch.setenv("MAMBAGLUE_MARCH", march)
+    else:
+        monkeypatch.delenv("MAMBAGLUE_MARCH", raising=False)
+    assert latency.section_name("cpu", "aliked") == section
+    assert latency.section_name("cuda", "aliked") == "cuda:aliked"

@@ -86,7 +86,8 @@ def test_native_branch_on_a_padded_batch(kernel):
     assert not out[~mask].any()
 
 
-@pytest.mark.parametrize("dim,d_state", [(48, 8), (64, 16)])  # 24 channels; 4 + 32 projections
+# 18 channels: no whole vector on any target; 64 / 16: 4 + 32 projections, more than it keeps
+@pytest.mark.parametrize("dim,d_state", [(36, 8), (64, 16)])
 def test_sizes_the_kernel_does_not_take_fall_back(kernel, dim, d_state):
     module = branch(dim, d_state, 4, seed=4)
     x = torch.randn(2, 40, dim)

@@ -2,7 +2,7 @@
 
 import pytest
 
-from mambaglue_loc.benchmark import operations
+from mambaglue_loc.benchmark import latency, operations
 from mambaglue_loc.models import native
 from mambaglue_loc.synthetic import confs
 from mambaglue_loc.synthetic.scene import default_scene_conf
@@ -25,7 +25,8 @@ def test_tiny_run_writes_the_table(tmp_path):
     output = tmp_path / "latency.md"
     operations.run("sift", 1, 1, output, "python -m test", 32, "exit", (320, 240), TINY_SCENE)
     text = output.read_text()
-    assert "<!-- operations:cpu:32:exit:1:begin -->" in text and "| linears |" in text
+    section = latency.section_name("cpu", "sift")
+    assert f"<!-- operations:{section}:32:exit:1:begin -->" in text and "| linears |" in text
     if native.mamba_branch() is not None:  # the kernel's time has its own row
         assert "| Mamba branch (native kernel) |" in text
     assert "| **total** |" in text and "GFLOP/s" in text

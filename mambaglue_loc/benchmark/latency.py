@@ -417,11 +417,24 @@ def cpu_flags() -> str:
     return " ".join(flag for flag in wanted if flag in flags) or platform.machine()
 
 
-def section_name(device: str, features: str) -> str:
-    """The report's section key: the device, the features where they are not SIFT, and the
-    kernels' target where it is not this CPU's (MAMBAGLUE_MARCH, e.g. x86-64-v3: AVX2)."""
+def cpu_kind() -> str:
+    """The CPU kind a report's section is kept under: '' for AVX-512 (the first kind measured),
+    the kernels' target where MAMBAGLUE_MARCH names one (e.g. x86-64-v3: AVX2 emulated), else
+    the widest vector set (avx2), so that one kind's figures never overwrite another's."""
     march = os.environ.get("MAMBAGLUE_MARCH")
-    parts = [device, *([features] if features != "sift" else []), *([march] if march else [])]
+    if march:
+        return march
+    flags = cpu_flags().split()
+    if "avx512f" in flags:
+        return ""
+    return "avx2" if "avx2" in flags else platform.machine()
+
+
+def section_name(device: str, features: str) -> str:
+    """The report's section key: the device, the features where they are not SIFT, and the CPU
+    kind where it is not AVX-512 (`cpu_kind`)."""
+    kind = cpu_kind() if device == "cpu" else ""
+    parts = [device, *([features] if features != "sift" else []), *([kind] if kind else [])]
     return ":".join(parts)
 
 

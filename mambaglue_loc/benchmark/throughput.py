@@ -45,7 +45,7 @@ from ..presets import load_preset
 from ..synthetic import confs as scene_confs
 from ..synthetic import default_conf as default_scene_conf
 from ..synthetic import generate_scene
-from .latency import cpu_flags, cpu_model, cpu_paths
+from .latency import cpu_flags, cpu_kind, cpu_model, cpu_paths
 
 logger = logging.getLogger(__name__)
 
@@ -498,7 +498,10 @@ def rate_line(row: dict, with_cpu: bool = False) -> str:
     return "| " + " | ".join(cells) + " |"
 
 
-BEGIN, END = "<!-- throughput:begin -->", "<!-- throughput:end -->"
+def markers() -> tuple[str, str]:
+    """The generated block's markers: one block per CPU kind (`latency.cpu_kind`)."""
+    key = ":".join(["throughput", *filter(None, [cpu_kind()])])
+    return f"<!-- {key}:begin -->", f"<!-- {key}:end -->"
 
 
 def render(report: dict) -> str:
@@ -634,7 +637,7 @@ def run_benchmark(
         report["sections"][section] = SECTION_FUNCS[section](conf, workdir, results, checkouts)
         logger.info("Section %s done in %.0f s", section, time.perf_counter() - start)
     report["machine"]["load average (1 min) at end"] = f"{os.getloadavg()[0]:.1f}"
-    io.write_block(output, BEGIN, END, render(report), "# Throughput")
+    io.write_block(output, *markers(), render(report), "# Throughput")
     io.write_text_atomic(workdir / "report.json", json.dumps(report, indent=1))
     logger.info("Wrote %s", output)
     return report
