@@ -32,6 +32,12 @@ def test_tiny_run_writes_the_table(tmp_path):
     assert "| **total** |" in text and "GFLOP/s" in text
     peak = float(text.split("same threads: **")[1].split(" ")[0])
     assert peak > 0
+    assert "Attention at one image's shape (32 tokens, fp32), GFLOP/s (of peak): fused " in text
+
+
+def test_attention_parts_measure_the_fused_kernel_and_its_products():
+    rates = operations.attention_parts(heads=2, size=64, head_dim=16, repeats=2)
+    assert set(rates) == {"fused", "q k^T", "p v"} and all(r > 0 for r in rates.values())
 
 
 @pytest.mark.parametrize("name", ["aten::mm", "aten::addmm"])

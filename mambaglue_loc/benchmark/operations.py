@@ -8,8 +8,8 @@ on the latency benchmark's pair at 1,024 keypoints (`--size`), under
 torch.profiler: each group of operations' time per pair; for the linears and attention also
 their FLOPs (from the recorded shapes) and GFLOP/s, against what one large fp32 matrix product
 reaches here on the same threads (the practical peak: what is left above it is not there to
-win). The table goes between `<!-- operations:<section>:<size>:<mode>:<threads>:begin/end -->`
-markers of the output.
+win), and attention fused against its two products alone at the same shapes. The table goes
+between `<!-- operations:<section>:<size>:<mode>:<threads>:begin/end -->` markers of the output.
 """
 
 from __future__ import annotations
@@ -68,6 +68,27 @@ def matmul_peak(threads: int, n: int = 2048, repeats: int = 5) -> float:
     return 2.0 * n**3 / best / 1e9
 
 
+def attention_parts(heads: int, size: int, head_dim: int, repeats: int = 5) -> dict[str, float]:
+    """GFLOP/s of fp32 attention at one image's shape (heads x size tokens x head_dim), fused
+    (PyTorch's kernel) and as its two products alone (q k^T and p v, as MKL's batched matrix
+    products, the softmax left out): how fast the fused kernel could be if its softmax were free.
+    """
+    q, k, v = (torch.randn(1, heads, size, head_dim) for _ in range(3))
+    p = torch.softmax(q @ k.transpose(-1, -2), -1)
+    runs = {
+        "fused": lambda: torch.nn.functional.scaled_dot_product_attention(q, k, v),
+        "q k^T": lambda: q @ k.transpose(-1, -2),
+        "p v": lambda: p @ v,
+    }
+    product = 2.0 * heads * size * size * head_dim
+    rates = {}
+    for name, run in runs.items():
+        run()
+        best = min(_timed(run) for _ in range(repeats))
+        rates[name] = (2 * product if name == "fused" else product) / best / 1e9
+    return rates
+
+
 def _timed(run) -> float:
     start = time.perf_counter()
     run()
@@ -95,7 +116,13 @@ def profile_model(net, data: dict, repeats: int) -> dict[str, dict[str, float]]:
 
 
 def render(
-    results: dict, peak: float, size: int, mode: str, command: str, info: dict[str, str]
+    results: dict,
+    peak: float,
+    size: int,
+    mode: str,
+    command: str,
+    info: dict[str, str],
+    parts: dict[str, float] | None = None,
 ) -> str:
     lines = [f"Command: `{command}`", ""]
     lines += [f"- {key}: {value}" for key, value in info.items()]
@@ -126,6 +153,14 @@ def render(
             f"| {label} | {m['ms']:.1f} | {g['ms']:.1f} | {gflops[0]} | {gflops[1]} "
             f"| {cells[0]} | {cells[1]} |"
         )
+    if parts:
+        rates = ", ".join(f"{name} {rate:.0f} ({rate / peak:.0%})" for name, rate in parts.items())
+        lines += [
+            "",
+            f"Attention at one image's shape ({size} tokens, fp32), GFLOP/s (of peak): {rates}; "
+            "the fused kernel against its two products run alone as MKL's batched matrix "
+            "products, without the softmax.",
+        ]
     return "\n".join(lines) + "\n"
 
 
@@ -152,8 +187,11 @@ def run(
         with torch.inference_mode():
             results[preset] = profile_model(net, data, repeats)
     peak = matmul_peak(torch.get_num_threads())
+    heads = net.conf["num_heads"]  # the presets' attention shapes are the same
+    parts = attention_parts(heads, size, net.conf["descriptor_dim"] // heads)
     key = f"{latency.section_name('cpu', features)}:{size}:{mode}:{torch.get_num_threads()}"
-    body = render(results, peak, size, mode, command, latency.machine_info("cpu", features))
+    info = latency.machine_info("cpu", features)
+    body = render(results, peak, size, mode, command, info, parts)
     begin, end = (MARKER.format(key=key, edge=edge) for edge in ("begin", "end"))
     write_block(output, begin, end, body, "# Latency")
     logger.info("Wrote the operations of %s to %s", key, output)
