@@ -1,7 +1,8 @@
-"""The native attention (`models/attention_kernel.c`), bf16 and int8: equal to attention on inputs
-rounded as the kernel rounds them, within a stated tolerance of fp32 attention, taken only where
-it applies, and close enough that the shipped weights still match the fixed pair as recorded; on
-a CPU without the kernel's instructions it is absent and PyTorch's kernel runs."""
+"""The native attention (`models/attention_kernel.c`), bf16, int8 and fp32: equal to attention on
+inputs rounded as the kernel rounds them (fp32: not rounded), within a stated tolerance of fp32
+attention, taken only where it applies, and close enough that the shipped weights still match the
+fixed pair as recorded; on a CPU without the kernel's instructions it is absent and PyTorch's
+kernel runs."""
 
 import os
 
@@ -15,13 +16,20 @@ from mambaglue_loc.models import LightGlue, MambaGlue, attention, native
 from mambaglue_loc.precision import autocast
 
 RECORDED = np.load(os.path.join(os.path.dirname(__file__), "data", "shipped_matches.npz"))
-FLAGS = {"bf16": ("avx512_bf16",), "int8": ("avx512_vnni", "avx512bw")}  # /proc/cpuinfo's
+FLAGS = {  # /proc/cpuinfo's
+    "bf16": ("avx512_bf16",),
+    "int8": ("avx512_vnni", "avx512bw"),
+    "fp32": ("avx2", "fma"),
+}
 
 
 def native_kernel(kind):
     if os.environ.get("MAMBAGLUE_NATIVE") == "0" or native._compiler() is None:
         pytest.skip("no native kernels here: MAMBAGLUE_NATIVE=0 or no C compiler")
     flags = native._cpu().split()  # the flags line native.py keys its build by
+    if kind == "fp32" and "avx512f" in flags:  # built for AVX2-only CPUs
+        assert native.attention(kind) is None
+        pytest.skip("an AVX-512 CPU: PyTorch's fp32 kernel, no native fp32 one")
     if not all(flag in flags for flag in FLAGS[kind]):
         assert native.attention(kind) is None  # built, but without the instructions
         pytest.skip(f"this CPU lacks {' / '.join(FLAGS[kind])}: no {kind} attention kernel")
@@ -30,7 +38,7 @@ def native_kernel(kind):
     return kernel
 
 
-@pytest.fixture(params=["bf16", "int8"])
+@pytest.fixture(params=["bf16", "int8", "fp32"])
 def kind(request):
     return request.param
 
@@ -42,10 +50,13 @@ def kernel(kind):
 
 @pytest.fixture
 def preferred():
-    """The kernel `precision: auto` takes on this CPU."""
+    """The kernel `precision: auto` takes on this CPU (on one thread: see `test_fp32_...`)."""
     if native.attention() is None:
-        native_kernel("int8")  # skips, saying why
-    return native.attention()
+        native_kernel("int8" if "avx512f" in native._cpu().split() else "fp32")  # skips
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield native.attention()
+    torch.set_num_threads(threads)
 
 
 def qkv(batch, heads, m, n, seed, spread=3.0, dim=32):
@@ -82,9 +93,12 @@ def int8_reference(q, k, v, scale):
 
 
 def close_to_reference(kind, out, q, k, v, scale) -> bool:
-    """bf16: within float rounding. int8: the same, but for the rare rounding of an input or a
-    numerator that lands one step apart from float64's (under 4% of the entries here)."""
+    """bf16, fp32: within float rounding. int8: the same, but for the rare rounding of an input or
+    a numerator that lands one step apart from float64's (under 4% of the entries here)."""
     out = out.double()
+    if kind == "fp32":
+        reference = F.scaled_dot_product_attention(q.double(), k.double(), v.double(), scale=scale)
+        return bool(((out - reference).abs() / v.abs().max()).max() < 1e-5)
     if kind == "bf16":
         return torch.allclose(out, bf16_reference(q, k, v, scale), atol=2e-3, rtol=1e-3)
     error = (out - int8_reference(q, k, v, scale)).abs() / v.abs().max()
@@ -171,3 +185,17 @@ def test_shipped_weights_with_native_attention_match_the_fixed_pair(kernel, monk
     matched = (m0 > -1) | (recorded > -1)
     assert (m0[matched] == recorded[matched]).mean() > 0.95
     assert (m0 > -1).sum() >= 50
+
+
+def test_fp32_kernel_only_where_a_pair_runs_on_one_thread(monkeypatch):
+    """It runs on the calling thread: on more, PyTorch's kernel (heads split over the threads)."""
+    kernel = native_kernel("fp32")
+    monkeypatch.setattr(native, "attention", lambda kind=None: kernel)
+    threads = torch.get_num_threads()
+    try:
+        torch.set_num_threads(1)
+        assert attention._kernel(32) is kernel and attention._kernel(64) is kernel
+        torch.set_num_threads(2)
+        assert attention._kernel(32) is None
+    finally:
+        torch.set_num_threads(threads)

@@ -148,13 +148,15 @@ def test_builds_for_other_cpu_kinds_equal_pytorch(
     kernel, march, lanes, fresh_loader, tmp_path, monkeypatch
 ):
     """The build an AVX2-only or an SSE-only x86 CPU gets (MAMBAGLUE_MARCH, run on this one):
-    its vectors as wide as those registers, the same outputs; no native attention there."""
+    its vectors as wide as those registers, the same outputs; native attention in fp32 on AVX2,
+    none on SSE."""
     if platform.machine() != "x86_64":
         pytest.skip("x86 targets")
     monkeypatch.setenv("XDG_CACHE_HOME", str(tmp_path))
     monkeypatch.setenv("MAMBAGLUE_MARCH", march)
     assert native.paths().startswith(f"Mamba branch: native, {lanes} floats")
-    assert native.attention() is None
+    attention = native.attention()
+    assert attention is native.attention("fp32") if lanes == 8 else attention is None
     for b, length, dim in [(1, 1, 64), (2, 257, 128)]:
         module = branch(dim, 8, 4, seed=length, strong=True)
         x = torch.randn(b, length, dim)

@@ -2,13 +2,14 @@
 `native_dot_products()`, the native kernel of `attention_kernel.c`, which takes its dot products
 in bf16 where the CPU has AVX-512-BF16 (2.2x the speed of the fp32 kernel at 2,048
 keypoints, docs/throughput.md), else in int8 where it has AVX-512-VNNI (2.8x at 2,048 keypoints,
-head size 64; 2.2x at 1,024, 32; docs/latency.md).
+head size 64; 2.2x at 1,024, 32; docs/latency.md), else in fp32 where it has AVX2 (nothing
+rounded: 1.2x at 2,048 keypoints on AMD Zen 3, one thread; docs/latency.md).
 
-A switch, not always on: the kernel rounds q, k, v and the probabilities to bf16 or int8, so
+A switch, not always on: the bf16 and int8 kernels round q, k, v and the probabilities, so
 matches move a little. `precision: auto`, the presets' default, turns it on for inference on the
 CPU (`mambaglue_loc.precision.autocast`); `fp32` keeps PyTorch's kernel. Training (autograd),
-masked (padded) batches, head sizes other than 32 and 64, other dtypes and CPUs with neither
-instruction set always take PyTorch's. The switch is per thread, as the worker threads of
+masked (padded) batches, head sizes other than 32 and 64, other dtypes and CPUs without AVX2
+always take PyTorch's. The switch is per thread, as the worker threads of
 `match_features` each enter it.
 """
 
@@ -56,8 +57,14 @@ def attention(
 def _kernel(head_size: int):
     """The native kernel for a head size. The bf16 path at 64 has not run on a CPU yet (it was
     written on one without AVX-512-BF16; tests/test_attention_kernel.py runs it where there is
-    one): until it has, head size 64 takes int8 on every CPU that has VNNI."""
-    return native.attention("int8") if head_size == 64 else native.attention()
+    one): until it has, head size 64 takes int8 on every CPU that has VNNI, else fp32. The fp32
+    kernel runs on the calling thread and is 1.1-1.2x PyTorch's on one: on more threads
+    PyTorch's, which splits the heads over them, is faster."""
+    kernel = native.attention("int8") or native.attention("fp32") if head_size == 64 else None
+    kernel = kernel or native.attention()
+    if kernel is not None and kernel is native.attention("fp32") and torch.get_num_threads() > 1:
+        return None
+    return kernel
 
 
 def _native_applies(q, k, v, attn_mask) -> bool:

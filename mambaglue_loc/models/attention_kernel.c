@@ -1,5 +1,5 @@
 /* Softmax attention with reduced-precision dot products, for CPU inference: bf16 on CPUs with
-   AVX-512-BF16, int8 on CPUs with AVX-512-VNNI but not BF16.
+   AVX-512-BF16, int8 on CPUs with AVX-512-VNNI but not BF16, fp32 (no rounding) on CPUs with AVX2 only.
 
    Why it exists: at 2,048 keypoints the fused fp32 attention kernel of PyTorch is most of a
    pair's time, and on these CPUs a bf16 dot product (vdpbf16ps: two products per fp32 lane)
@@ -11,6 +11,10 @@
    (dimension), the scores are exact int32 sums scaled to fp32, the softmax is fp32, and its
    numerators (in [0, 1]) are rounded to multiples of 1/255 for the int32 product with v; the
    denominator is the sum of the rounded numerators, so the weights still sum to 1.
+   fp32 (AVX2 + FMA, for CPUs without AVX-512): nothing rounded; at head size 32 PyTorch's fused
+   kernel runs its products through MKL at about 60% of the FMA peak, and these blocks of 4
+   queries x 16 keys in registers reach more. (int16 products, vpmaddwd, do no more products a
+   cycle than fp32 FMAs on AMD Zen 3: measured, not kept.)
    native.py compiles this file with -O3 -ffast-math -march=native; a function whose
    instructions this CPU lacks returns -1 and the caller uses PyTorch's kernel.
 
@@ -36,8 +40,15 @@
 #define INT8_KERNEL
 #endif
 
-#if defined(BF16_KERNEL) || defined(INT8_KERNEL)
+#if defined(__AVX2__) && defined(__FMA__) && !defined(__AVX512F__) /* AVX-512: PyTorch's */
+#define FP32_KERNEL
+#endif
+
+#if defined(BF16_KERNEL) || defined(INT8_KERNEL) || defined(FP32_KERNEL)
 #include <immintrin.h>
+#endif
+
+#if defined(BF16_KERNEL) || defined(INT8_KERNEL)
 
 static long padded_keys(long n)
 {
@@ -388,6 +399,169 @@ static void int8_slice(const float *restrict q, const float *restrict k, const f
 
 #endif
 
+
+#ifdef FP32_KERNEL
+#define ROWS8 6   /* queries per block: 6 x 2 accumulators of 8 lanes, 15 of 16 registers */
+#define KEYS8 16  /* keys per block of the score product, dimensions per pass with v */
+
+/* 2^f on [-1/2, 1/2], ascending: Cephes' exp2f coefficients, relative error about 2e-7. */
+static const float exp2_sextic8[] = {1.0f,
+                                     6.931472028550421e-1f,
+                                     2.402264791363012e-1f,
+                                     5.550332471162809e-2f,
+                                     9.618437357674640e-3f,
+                                     1.339887440266574e-3f,
+                                     1.535336188319500e-4f};
+
+static inline float hmax8(__m256 x)
+{
+    __m128 m = _mm_max_ps(_mm256_castps256_ps128(x), _mm256_extractf128_ps(x, 1));
+    m = _mm_max_ps(m, _mm_movehl_ps(m, m));
+    return _mm_cvtss_f32(_mm_max_ss(m, _mm_shuffle_ps(m, m, 1)));
+}
+
+static inline float hsum8(__m256 x)
+{
+    __m128 s = _mm_add_ps(_mm256_castps256_ps128(x), _mm256_extractf128_ps(x, 1));
+    s = _mm_add_ps(s, _mm_movehl_ps(s, s));
+    return _mm_cvtss_f32(_mm_add_ss(s, _mm_shuffle_ps(s, s, 1)));
+}
+
+/* All-ones in the lanes of 8 keys that are among the n real ones, given n - first key. */
+static inline __m256 keys_mask8(long left)
+{
+    const __m256i lanes = _mm256_setr_epi32(0, 1, 2, 3, 4, 5, 6, 7);
+    const __m256i count = _mm256_set1_epi32((int)(left < 0 ? 0 : left < 8 ? left : 8));
+    return _mm256_castsi256_ps(_mm256_cmpgt_epi32(count, lanes));
+}
+
+/* 2^max(x, -126): 2^round(x) (added to the exponent bits) times the polynomial of the rest. */
+static inline __m256 exp2_ps8(__m256 x)
+{
+    x = _mm256_max_ps(x, _mm256_set1_ps(-126.0f));
+    const __m256 whole = _mm256_round_ps(x, _MM_FROUND_TO_NEAREST_INT | _MM_FROUND_NO_EXC);
+    const __m256 f = _mm256_sub_ps(x, whole);
+    __m256 y = _mm256_set1_ps(exp2_sextic8[6]);
+    for (int i = 5; i >= 0; i--)
+        y = _mm256_fmadd_ps(y, f, _mm256_set1_ps(exp2_sextic8[i]));
+    const __m256i bits = _mm256_slli_epi32(_mm256_cvtps_epi32(whole), 23);
+    return _mm256_castsi256_ps(_mm256_add_epi32(_mm256_castps_si256(y), bits));
+}
+
+/* Keeps two loaded vectors in registers: else gcc folds each load into every FMA that reads
+   it, 12 loads for 8 FMAs where 2 loads/cycle are what the core takes (the kernel at 0.6x
+   PyTorch's instead of 1.3x). */
+static inline void in_registers(__m256 *a, __m256 *b)
+{
+    __asm__("" : "+x"(*a), "+x"(*b));
+}
+
+static size_t fp32_work(long n, long dim)
+{
+    const long padded = (n + KEYS8 - 1) / KEYS8 * KEYS8;
+    return sizeof(float) * (padded * dim + 2 * ROWS8 * padded);
+}
+
+/* One slice. kt: k in blocks of KEYS8 keys, each dim x KEYS8 (a dimension's keys side by side,
+   0 past n), so that a block's loads are contiguous: with a dimension's keys all side by side
+   (rows padded apart) they fell into one cache set and the kernel ran at half the speed.
+   s, p: the scores and the softmax numerators of a block of rows. v is read as it is. */
+static void fp32_slice(const float *restrict q, const float *restrict k, const float *restrict v,
+                       float *restrict out, long m, long n, long dim, float scale, void *work)
+{
+    const long padded = (n + KEYS8 - 1) / KEYS8 * KEYS8;
+    float *restrict kt = work;
+    float *restrict s = kt + padded * dim;
+    float *restrict p = s + ROWS8 * padded;
+    for (long j = 0; j < padded; j++)
+        for (long d = 0; d < dim; d++)
+            kt[(j / KEYS8 * dim + d) * KEYS8 + j % KEYS8] = j < n ? k[j * dim + d] : 0.0f;
+    const float log2e = 1.4426950408889634f;
+    const __m256 lowest = _mm256_set1_ps(-INFINITY);
+    for (long i0 = 0; i0 < m; i0 += ROWS8) {
+        const long rows = m - i0 < ROWS8 ? m - i0 : ROWS8;
+        float qr[ROWS8][MAXDIM];
+        for (long r = 0; r < ROWS8; r++)
+            for (long d = 0; d < dim; d++)
+                qr[r][d] = r < rows ? q[(i0 + r) * dim + d] : 0.0f;
+        /* scores s = q k^T, ROWS8 x padded, and each row's maximum over the n keys */
+        __m256 top[ROWS8];
+        for (long r = 0; r < ROWS8; r++)
+            top[r] = lowest;
+        for (long j0 = 0; j0 < padded; j0 += KEYS8) {
+            __m256 acc[ROWS8][2];
+            for (long r = 0; r < ROWS8; r++)
+                acc[r][0] = acc[r][1] = _mm256_setzero_ps();
+            const float *block = kt + j0 * dim;
+            for (long d = 0; d < dim; d++) {
+                __m256 k0 = _mm256_loadu_ps(block + d * KEYS8);
+                __m256 k1 = _mm256_loadu_ps(block + d * KEYS8 + 8);
+                in_registers(&k0, &k1);
+                for (long r = 0; r < ROWS8; r++) {
+                    const __m256 qd = _mm256_broadcast_ss(&qr[r][d]);
+                    acc[r][0] = _mm256_fmadd_ps(qd, k0, acc[r][0]);
+                    acc[r][1] = _mm256_fmadd_ps(qd, k1, acc[r][1]);
+                }
+            }
+            if (j0 + KEYS8 > n) { /* the padding keys do not count for the maximum */
+                const __m256 valid0 = keys_mask8(n - j0), valid1 = keys_mask8(n - j0 - 8);
+                for (long r = 0; r < ROWS8; r++) {
+                    acc[r][0] = _mm256_blendv_ps(lowest, acc[r][0], valid0);
+                    acc[r][1] = _mm256_blendv_ps(lowest, acc[r][1], valid1);
+                }
+            }
+            for (long r = 0; r < ROWS8; r++) {
+                _mm256_storeu_ps(s + r * padded + j0, acc[r][0]);
+                _mm256_storeu_ps(s + r * padded + j0 + 8, acc[r][1]);
+                top[r] = _mm256_max_ps(top[r], _mm256_max_ps(acc[r][0], acc[r][1]));
+            }
+        }
+        /* softmax numerators 2^((s - top) scale log2 e), 0 for the padding keys, and sums */
+        float total[ROWS8];
+        for (long r = 0; r < ROWS8; r++) {
+            const float *sr = s + r * padded;
+            const __m256 a = _mm256_set1_ps(scale * log2e);
+            const __m256 b = _mm256_set1_ps(-hmax8(top[r]) * scale * log2e);
+            __m256 sum = _mm256_setzero_ps();
+            for (long j = 0; j < padded; j += 8) {
+                const __m256 x = _mm256_fmadd_ps(_mm256_loadu_ps(sr + j), a, b);
+                __m256 e = exp2_ps8(x);
+                if (j + 8 > n) /* the padding keys get 0 */
+                    e = _mm256_and_ps(e, keys_mask8(n - j));
+                sum = _mm256_add_ps(sum, e);
+                _mm256_storeu_ps(p + r * padded + j, e);
+            }
+            total[r] = hsum8(sum);
+        }
+        /* out = p v / total, KEYS8 dimensions at a time */
+        for (long c = 0; c < dim; c += KEYS8) {
+            __m256 acc[ROWS8][2];
+            for (long r = 0; r < ROWS8; r++)
+                acc[r][0] = acc[r][1] = _mm256_setzero_ps();
+            for (long j = 0; j < n; j++) {
+                __m256 v0 = _mm256_loadu_ps(v + j * dim + c);
+                __m256 v1 = _mm256_loadu_ps(v + j * dim + c + 8);
+                in_registers(&v0, &v1);
+                for (long r = 0; r < ROWS8; r++) {
+                    const __m256 pr = _mm256_broadcast_ss(p + r * padded + j);
+                    acc[r][0] = _mm256_fmadd_ps(pr, v0, acc[r][0]);
+                    acc[r][1] = _mm256_fmadd_ps(pr, v1, acc[r][1]);
+                }
+            }
+            float o[ROWS8][KEYS8]; /* all rows, so that acc stays in registers */
+            for (long r = 0; r < ROWS8; r++) {
+                const __m256 inverse = _mm256_set1_ps(1.0f / total[r]);
+                _mm256_storeu_ps(o[r], _mm256_mul_ps(acc[r][0], inverse));
+                _mm256_storeu_ps(o[r] + 8, _mm256_mul_ps(acc[r][1], inverse));
+            }
+            for (long r = 0; r < rows; r++)
+                memcpy(out + (i0 + r) * dim + c, o[r], sizeof(o[r]));
+        }
+    }
+}
+
+#endif
+
 typedef void slice_fn(const float *restrict q, const float *restrict k, const float *restrict v,
                       float *restrict out, long m, long n, long dim, float scale, void *work);
 
@@ -398,6 +572,10 @@ typedef void slice_fn(const float *restrict q, const float *restrict k, const fl
 #ifndef INT8_KERNEL
 #define int8_slice NULL
 #define int8_work NULL
+#endif
+#ifndef FP32_KERNEL
+#define fp32_slice NULL
+#define fp32_work NULL
 #endif
 
 /* Each slice in turn, in one workspace of work(n, dim) bytes; -1 without the slice function:
@@ -434,4 +612,10 @@ int mambaglue_attention_int8(const float *q, const float *k, const float *v, flo
                              long batch, long m, long n, long dim, float scale)
 {
     return run(int8_slice, int8_work, q, k, v, out, batch, m, n, dim, scale);
+}
+
+int mambaglue_attention_fp32(const float *q, const float *k, const float *v, float *out,
+                             long batch, long m, long n, long dim, float scale)
+{
+    return run(fp32_slice, fp32_work, q, k, v, out, batch, m, n, dim, scale);
 }

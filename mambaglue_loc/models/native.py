@@ -37,7 +37,7 @@ BASE_FLAGS = ["-O3", "-ffast-math", "-fPIC"]
 # library, which turns on flush-to-zero for the whole process when the library is loaded.
 LINK_FLAGS = ["-shared", "-lm"]
 
-ATTENTION_KINDS = ("bf16", "int8")  # in order of preference
+ATTENTION_KINDS = ("bf16", "int8", "fp32")  # in order of preference
 
 _lock = threading.Lock()
 
@@ -151,8 +151,8 @@ def mamba_branch():
 @functools.cache
 def attention(kind: str | None = None):
     """The attention `f(q, k, v, out, batch, M, N, dim, scale) -> status` (see
-    attention_kernel.c) with `kind` ("bf16": AVX-512-BF16, "int8": AVX-512-VNNI) dot products;
-    by default the first of ATTENTION_KINDS this CPU has (bf16 keeps more of the matches).
+    attention_kernel.c) with `kind` ("bf16": AVX-512-BF16, "int8": AVX-512-VNNI, "fp32": AVX2) dot
+    products; by default the first of ATTENTION_KINDS this CPU has (bf16 keeps more of the matches).
     None: no library, or a CPU without those instructions."""
     library = _library()
     if library is None:
@@ -195,6 +195,14 @@ def openmp() -> tuple[int | None, int | None]:
 VECTOR_UNITS = {16: "AVX-512", 8: "AVX2", 4: "SSE"}
 
 
+def _attention_path(kind: str | None) -> str:
+    if kind is None:
+        return "PyTorch fp32"
+    if kind == "fp32":
+        return "native fp32 kernel on one thread, PyTorch's on more"
+    return f"native {kind} dot products"
+
+
 def paths() -> str:
     """Which CPU paths run, for benchmark reports: e.g. "Mamba branch: native, 8 floats a
     vector (AVX2); attention: PyTorch fp32"."""
@@ -209,7 +217,7 @@ def paths() -> str:
     )
     return (
         f"Mamba branch: native, {lanes} floats a vector ({unit}); attention under precision "
-        f"auto: {f'native {kind} dot products' if kind else 'PyTorch fp32'}"
+        f"auto: {_attention_path(kind)}"
     )
 
 
