@@ -531,13 +531,19 @@ class MatchAssignment(nn.Module):
         (M+1) x (N+1) assignment: the matches need only the row and column maxima of its
         M x N part, so the two log-softmaxes are summed in place and the matchability terms
         added along the way. The same sums in another order (tests compare); at 2,048
-        keypoints a third less time than the full assignment (docs/latency.md).
+        keypoints a third less time than the full assignment (docs/latency.md). On the CPU
+        without autograd the native kernel takes the maxima from three sweeps of the
+        similarity (`assignment_kernel.c`: 12 against 54 ms at 2,048 x 2,048).
         """
         sim, z0, z1 = self._similarity(x0, x1, mask0, mask1)
         certainty0, certainty1 = F.logsigmoid(z0), F.logsigmoid(z1).transpose(1, 2)
-        work = F.log_softmax(sim, 2).add_(F.log_softmax(sim, 1)).add_(certainty1)
-        values0, indices0 = work.max(2)
-        values1, indices1 = work.add_(certainty0).max(1)
+        maxima = _native_maxima(sim, certainty0, certainty1)
+        if maxima is None:
+            work = F.log_softmax(sim, 2).add_(F.log_softmax(sim, 1)).add_(certainty1)
+            values0, indices0 = work.max(2)
+            values1, indices1 = work.add_(certainty0).max(1)
+        else:
+            values0, indices0, values1, indices1 = maxima
         return mutual_matches(
             values0 + certainty0.squeeze(-1), indices0, values1, indices1, threshold
         )
@@ -550,6 +556,26 @@ class MatchAssignment(nn.Module):
         if mask0 is not None:
             sim = sim.masked_fill(~(mask0[:, :, None] & mask1[:, None, :]), mask_fill_value(sim))
         return sim, self.matchability(x0).float(), self.matchability(x1).float()
+
+
+def _native_maxima(sim: torch.Tensor, certainty0: torch.Tensor, certainty1: torch.Tensor):
+    """`MatchAssignment.match`'s row maxima (without the last certainty0 term) and column maxima
+    with their indices, from the native kernel; None where it does not run."""
+    kernel = native.assignment_maxima()
+    if kernel is None or torch.is_grad_enabled() or sim.device.type != "cpu":
+        return None
+    if sim.dtype != torch.float32 or sim.shape[1] == 0 or sim.shape[2] == 0:
+        return None
+    b, m, n = sim.shape
+    sim = sim.contiguous()
+    c0, c1 = certainty0.reshape(b, m).contiguous(), certainty1.reshape(b, n).contiguous()
+    values0, values1 = sim.new_empty(b, m), sim.new_empty(b, n)
+    indices0 = torch.empty(b, m, dtype=torch.long)
+    indices1 = torch.empty(b, n, dtype=torch.long)
+    work = sim.new_empty(4 * (m + n))
+    tensors = (sim, c0, c1, values0, indices0, values1, indices1)
+    kernel(*(t.data_ptr() for t in tensors), b, m, n, work.data_ptr())
+    return values0, indices0, values1, indices1
 
 
 def filter_matches(scores: torch.Tensor, threshold: float):

@@ -1,10 +1,11 @@
-"""Compile and load the CPU kernels, `mamba_kernel.c` and `attention_kernel.c`, with the system
-C compiler, as one library.
+"""Compile and load the CPU kernels, `mamba_kernel.c`, `attention_kernel.c` and
+`assignment_kernel.c`, with the system C compiler, as one library.
 
-`mamba_branch()` and `attention()` return a kernel as a ctypes function (the call releases the
-GIL), or None where env `MAMBAGLUE_NATIVE=0`, no compiler is found (`$CC`, else `cc` or `gcc`) or it
-fails; then one log line says that they fall back to PyTorch. `attention()` is also None on a
-CPU with neither AVX-512-BF16 nor AVX-512-VNNI. It is decided once per process.
+`mamba_branch()`, `attention()` and `assignment_maxima()` return a kernel as a ctypes function
+(the call releases the GIL), or None where env `MAMBAGLUE_NATIVE=0`, no compiler is found (`$CC`,
+else `cc` or `gcc`) or it fails; then one log line says that they fall back to PyTorch.
+`attention()` is also None on a CPU with neither AVX-512 (BF16 or VNNI) nor AVX2. It is decided
+once per process.
 
 The library is cached in `$XDG_CACHE_HOME/mambaglue_loc` (default `~/.cache/mambaglue_loc`), a
 fresh temporary directory where that is not writable, under a name keyed by the source, the
@@ -31,7 +32,10 @@ from pathlib import Path
 
 logger = logging.getLogger(__name__)
 
-SOURCES = [Path(__file__).with_name(name) for name in ("mamba_kernel.c", "attention_kernel.c")]
+SOURCES = [
+    Path(__file__).with_name(name)
+    for name in ("mamba_kernel.c", "attention_kernel.c", "assignment_kernel.c")
+]
 BASE_FLAGS = ["-O3", "-ffast-math", "-fPIC"]
 # Linked in a separate step, without -ffast-math: gcc < 13 would link crtfastmath.o into the
 # library, which turns on flush-to-zero for the whole process when the library is loaded.
@@ -130,12 +134,23 @@ def _load() -> ctypes.CDLL | None:
         attention = getattr(library, f"mambaglue_attention_{kind}")
         attention.argtypes = [ctypes.c_void_p] * 4 + [ctypes.c_long] * 4 + [ctypes.c_float]
         attention.restype = ctypes.c_int
+    maxima = library.mambaglue_assignment_maxima
+    maxima.argtypes = [pointer] * 7 + [size] * 3 + [pointer]
+    maxima.restype = ctypes.c_int
     return library
 
 
 def _library() -> ctypes.CDLL | None:
     with _lock:
         return _load()
+
+
+def assignment_maxima():
+    """The row and column maxima of the match assignment `f(sim, c0, c1, values0, indices0,
+    values1, indices1, batch, M, N, work) -> 0` (see assignment_kernel.c), or None: no
+    library."""
+    library = _library()
+    return None if library is None else library.mambaglue_assignment_maxima
 
 
 @functools.cache
