@@ -33,7 +33,8 @@ def autocast(device: torch.device | str, precision: str) -> contextlib.AbstractC
     """fp32 | bf16 (autocast: CUDA, or a CPU with native bf16) | fp16 (autocast, CUDA) | auto
     (the matchers' default): fp32 but for what was measured to keep the matches, which so far
     is attention's dot products in bf16 on a CPU with AVX-512-BF16, in int8 on one with
-    AVX-512-VNNI only (`models/attention.py`; not autocast, which rounds every layer). On CUDA
+    AVX-512-VNNI only, in our fp32 kernel on one with AVX2 only (`models/attention.py`; not
+    autocast, which rounds every layer). On CUDA
     auto is fp32: fp16 there is not measured."""
     if precision not in PRECISIONS:
         raise ValueError(f"precision must be one of {PRECISIONS}, got {precision!r}")

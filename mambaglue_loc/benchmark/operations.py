@@ -1,7 +1,8 @@
 """Where a pair's time goes, per operation, against this machine's matrix-product peak (#51).
 
     python -m mambaglue_loc.benchmark.operations [--features sift|aliked] [--threads T]
-        [--size 1024] [--mode full|exit] [--repeats 5] [--output docs/latency.md]
+        [--size 1024] [--mode full|exit] [--precision fp32|auto] [--repeats 5]
+        [--output docs/latency.md]
 
 Both presets (at full depth, or with the exit test and pruning as `match_features` runs them)
 on the latency benchmark's pair at 1,024 keypoints (`--size`), under
@@ -9,7 +10,8 @@ torch.profiler: each group of operations' time per pair; for the linears and att
 their FLOPs (from the recorded shapes) and GFLOP/s, against what one large fp32 matrix product
 reaches here on the same threads (the practical peak: what is left above it is not there to
 win), and attention fused against its two products alone at the same shapes. The table goes
-between `<!-- operations:<section>:<size>:<mode>:<threads>:begin/end -->` markers of the output.
+between `<!-- operations:<section>:<size>:<mode>:<threads>:begin/end -->` markers of the output
+(`:auto` after `<threads>` under precision auto).
 """
 
 from __future__ import annotations
@@ -28,6 +30,7 @@ from torch.profiler import ProfilerActivity, profile
 
 from .. import memory
 from ..io import write_block
+from ..precision import autocast
 from . import latency
 
 logger = logging.getLogger(__name__)
@@ -38,6 +41,7 @@ GROUPS = {  # aten op (or record_function) -> group; the rest: element-wise, cop
     "aten::_scaled_dot_product_flash_attention_for_cpu": "attention (PyTorch's kernel)",
     "mambaglue::attention": "attention (native kernel)",
     "mambaglue::mamba_branch": "Mamba branch (native kernel)",
+    "mambaglue::assignment_maxima": "assignment maxima (native kernel)",
     "aten::bmm": "assignment products",
     "aten::mm": "assignment products",
 }
@@ -45,8 +49,17 @@ OTHER = "other (element-wise, copies, norms, softmaxes)"
 MARKER = "<!-- operations:{key}:{edge} -->"
 
 
+def group_of(name: str) -> str:
+    """The group of an aten op or of one of our record_functions (named with a shape)."""
+    return GROUPS.get(name.split(" ")[0], OTHER)
+
+
 def flops(name: str, shapes: list) -> float:
-    """The multiply-adds x 2 of one call, from its input shapes; 0 where not counted."""
+    """The multiply-adds x 2 of one call, from its input shapes (our native attention: from its
+    name, "mambaglue::attention BxMxNxD"); 0 where not counted."""
+    if name.startswith("mambaglue::attention "):
+        batch, length, keys, e = (int(x) for x in name.split(" ")[1].split("x"))
+        return 2.0 * batch * length * keys * 2 * e
     if name == "aten::addmm" and len(shapes) >= 3 and len(shapes[1]) == 2:
         (m, k), (_, n) = shapes[1], shapes[2]
         return 2.0 * m * k * n
@@ -106,7 +119,7 @@ def profile_model(net, data: dict, repeats: int) -> dict[str, dict[str, float]]:
     for event in prof.key_averages(group_by_input_shape=True):
         ms = event.self_cpu_time_total / 1e3 / repeats
         total_ms += ms
-        group = groups[GROUPS.get(event.key, OTHER)]
+        group = groups[group_of(event.key)]
         group["calls"] += event.count / repeats
         group["ms"] += ms
         group["gflop"] += flops(event.key, event.input_shapes) * event.count / repeats / 1e9
@@ -120,6 +133,7 @@ def render(
     peak: float,
     size: int,
     mode: str,
+    precision: str,
     command: str,
     info: dict[str, str],
     parts: dict[str, float] | None = None,
@@ -130,9 +144,9 @@ def render(
         f"- peak: one 2,048³ fp32 matrix product here, same threads: **{peak:.0f} GFLOP/s**",
         "",
         f"{'Full depth' if mode == 'full' else 'Exit test and pruning'}, {size} keypoints per "
-        "image, per pair. Profiled: the profiler's own cost inflates the small operations a "
-        "little, and the presets run one after the other, not interleaved: read the shares "
-        "here, the ratio in the latency table.",
+        f"image, precision {precision}, per pair. Profiled: the profiler's own cost inflates "
+        "the small operations a little, and the presets run one after the other, not "
+        "interleaved: read the shares here, the ratio in the latency table.",
         "",
         "| operation | MambaGlue ms | LightGlue ms | MambaGlue GFLOP | LightGlue GFLOP "
         "| GFLOP/s (MambaGlue) | of peak |",
@@ -174,8 +188,10 @@ def run(
     mode: str = "full",
     image_size: tuple[int, int] = latency.IMAGE_SIZE,
     scene_conf: dict | None = None,
+    precision: str = "fp32",
 ) -> Path:
-    """Profile both presets on the latency benchmark's pair and write the table to `output`."""
+    """Profile both presets on the latency benchmark's pair and write the table to `output`;
+    `precision` auto as `match_features` runs them (the native attention kernels)."""
     if threads:
         torch.set_num_threads(threads)
     memory.bound_heap()
@@ -184,14 +200,15 @@ def run(
     results = {}
     for preset in latency.PRESETS:
         net, _ = latency.build_model(preset, mode, features=features)  # as match_features does
-        with torch.inference_mode():
+        with torch.inference_mode(), autocast("cpu", precision):
             results[preset] = profile_model(net, data, repeats)
     peak = matmul_peak(torch.get_num_threads())
     heads = net.conf["num_heads"]  # the presets' attention shapes are the same
     parts = attention_parts(heads, size, net.conf["descriptor_dim"] // heads)
     key = f"{latency.section_name('cpu', features)}:{size}:{mode}:{torch.get_num_threads()}"
+    key += "" if precision == "fp32" else f":{precision}"
     info = latency.machine_info("cpu", features)
-    body = render(results, peak, size, mode, command, info, parts)
+    body = render(results, peak, size, mode, precision, command, info, parts)
     begin, end = (MARKER.format(key=key, edge=edge) for edge in ("begin", "end"))
     write_block(output, begin, end, body, "# Latency")
     logger.info("Wrote the operations of %s to %s", key, output)
@@ -206,11 +223,19 @@ def main(argv: list[str] | None = None) -> Path:
     parser.add_argument("--size", type=int, default=SIZE, help="keypoints per image")
     parser.add_argument("--mode", choices=list(latency.MODES), default="full")
     parser.add_argument("--repeats", type=int, default=5)
+    parser.add_argument("--precision", choices=["fp32", "auto"], default="fp32")
     parser.add_argument("--output", type=Path, default=Path("docs/latency.md"))
     args = parser.parse_args(argv)
     command = shlex.join(["python", "-m", "mambaglue_loc.benchmark.operations", *argv])
     return run(
-        args.features, args.threads, args.repeats, args.output, command, args.size, args.mode
+        args.features,
+        args.threads,
+        args.repeats,
+        args.output,
+        command,
+        args.size,
+        args.mode,
+        precision=args.precision,
     )
 
 

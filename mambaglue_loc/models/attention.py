@@ -85,7 +85,8 @@ def _native_attention(kernel, q, k, v, scale: float | None) -> torch.Tensor:
     q, k, v = (t.reshape(-1, t.shape[-2], d).contiguous() for t in (q, k, v))
     out = torch.empty_like(q)
     scale = d**-0.5 if scale is None else scale
-    with torch.profiler.record_function("mambaglue::attention"):  # named in profiles
+    # named in profiles, with the shape (benchmark/operations.py counts its FLOPs from it)
+    with torch.profiler.record_function(f"mambaglue::attention {q.shape[0]}x{m}x{n}x{d}"):
         status = kernel(
             q.data_ptr(), k.data_ptr(), v.data_ptr(), out.data_ptr(), q.shape[0], m, n, d, scale
         )

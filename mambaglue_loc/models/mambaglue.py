@@ -574,7 +574,8 @@ def _native_maxima(sim: torch.Tensor, certainty0: torch.Tensor, certainty1: torc
     indices1 = torch.empty(b, n, dtype=torch.long)
     work = sim.new_empty(4 * (m + n))
     tensors = (sim, c0, c1, values0, indices0, values1, indices1)
-    kernel(*(t.data_ptr() for t in tensors), b, m, n, work.data_ptr())
+    with torch.profiler.record_function("mambaglue::assignment_maxima"):  # named in profiles
+        kernel(*(t.data_ptr() for t in tensors), b, m, n, work.data_ptr())
     return values0, indices0, values1, indices1
 
 
