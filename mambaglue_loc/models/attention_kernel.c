@@ -74,7 +74,7 @@ static inline __m512 exp2_ps(__m512 x, float lowest, const float *c, int degree)
 }
 #endif
 
-#ifdef BF16_KERNEL
+#if defined(BF16_KERNEL) || defined(FP32_KERNEL)
 /* 2^f on [-1/2, 1/2], ascending: Cephes' exp2f coefficients, relative error about 2e-7. */
 static const float exp2_sextic[] = {1.0f,
                                     6.931472028550421e-1f,
@@ -83,7 +83,9 @@ static const float exp2_sextic[] = {1.0f,
                                     9.618437357674640e-3f,
                                     1.339887440266574e-3f,
                                     1.535336188319500e-4f};
+#endif
 
+#ifdef BF16_KERNEL
 static inline uint16_t to_bf16(float x)
 {
     uint32_t bits;
@@ -404,15 +406,6 @@ static void int8_slice(const float *restrict q, const float *restrict k, const f
 #define ROWS8 6   /* queries per block: 6 x 2 accumulators of 8 lanes, 15 of 16 registers */
 #define KEYS8 16  /* keys per block of the score product, dimensions per pass with v */
 
-/* 2^f on [-1/2, 1/2], ascending: Cephes' exp2f coefficients, relative error about 2e-7. */
-static const float exp2_sextic8[] = {1.0f,
-                                     6.931472028550421e-1f,
-                                     2.402264791363012e-1f,
-                                     5.550332471162809e-2f,
-                                     9.618437357674640e-3f,
-                                     1.339887440266574e-3f,
-                                     1.535336188319500e-4f};
-
 static inline float hmax8(__m256 x)
 {
     __m128 m = _mm_max_ps(_mm256_castps256_ps128(x), _mm256_extractf128_ps(x, 1));
@@ -441,9 +434,9 @@ static inline __m256 exp2_ps8(__m256 x)
     x = _mm256_max_ps(x, _mm256_set1_ps(-126.0f));
     const __m256 whole = _mm256_round_ps(x, _MM_FROUND_TO_NEAREST_INT | _MM_FROUND_NO_EXC);
     const __m256 f = _mm256_sub_ps(x, whole);
-    __m256 y = _mm256_set1_ps(exp2_sextic8[6]);
+    __m256 y = _mm256_set1_ps(exp2_sextic[6]);
     for (int i = 5; i >= 0; i--)
-        y = _mm256_fmadd_ps(y, f, _mm256_set1_ps(exp2_sextic8[i]));
+        y = _mm256_fmadd_ps(y, f, _mm256_set1_ps(exp2_sextic[i]));
     const __m256i bits = _mm256_slli_epi32(_mm256_cvtps_epi32(whole), 23);
     return _mm256_castsi256_ps(_mm256_add_epi32(_mm256_castps_si256(y), bits));
 }
