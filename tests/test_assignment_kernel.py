@@ -26,10 +26,15 @@ def pytorch_maxima(sim, certainty0, certainty1):
     return values0, indices0, values1, indices1
 
 
-@pytest.mark.parametrize("b, m, n", [(1, 1, 1), (1, 1, 7), (2, 37, 45), (1, 1024, 700)])
-def test_equals_pytorch(kernel, b, m, n):
+@pytest.mark.parametrize(
+    "b, m, n, spread",
+    [(1, 1, 1, 6), (1, 1, 7, 6), (2, 37, 45, 6), (1, 1024, 700, 6), (2, 30, 25, 1e6)],
+)
+def test_equals_pytorch(kernel, b, m, n, spread):
+    """Also at similarities of 1e6 (a sharp model), where one float step is 0.06: the log-softmax
+    terms must be formed as PyTorch forms them."""
     g = torch.Generator().manual_seed(m + n)
-    sim = torch.randn(b, m, n, generator=g) * 6
+    sim = torch.randn(b, m, n, generator=g) * spread
     certainty0 = F.logsigmoid(torch.randn(b, m, 1, generator=g))
     certainty1 = F.logsigmoid(torch.randn(b, 1, n, generator=g))
     with torch.inference_mode():

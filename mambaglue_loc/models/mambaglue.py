@@ -572,7 +572,7 @@ def _native_maxima(sim: torch.Tensor, certainty0: torch.Tensor, certainty1: torc
     values0, values1 = sim.new_empty(b, m), sim.new_empty(b, n)
     indices0 = torch.empty(b, m, dtype=torch.long)
     indices1 = torch.empty(b, n, dtype=torch.long)
-    work = sim.new_empty(4 * (m + n))
+    work = sim.new_empty(2 * m + 4 * n)
     tensors = (sim, c0, c1, values0, indices0, values1, indices1)
     with torch.profiler.record_function("mambaglue::assignment_maxima"):  # named in profiles
         kernel(*(t.data_ptr() for t in tensors), b, m, n, work.data_ptr())
