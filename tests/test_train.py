@@ -3,8 +3,10 @@
 import json
 import math
 import os
+import signal
 import subprocess
 import sys
+import time
 from pathlib import Path
 
 import cv2
@@ -439,3 +441,39 @@ def test_mambaglue_aliked_fine_tunes_from_the_released_lightglue(tmp_path: Path)
     with pytest.raises(ValueError, match="trains on sift pairs .* the model is for aliked"):
         train(sift_pairs, tmp_path / "refused")
     assert not (tmp_path / "refused").exists()
+
+
+def test_cache_workers_end_with_the_trainer(tmp_path: Path):
+    """A worker that ran `die_with_parent` ends when the process that started it is killed, so
+    no orphan keeps a cache shard locked for the next `--resume`."""
+    if not sys.platform.startswith("linux"):
+        pytest.skip("PR_SET_PDEATHSIG is Linux's")
+    pid_file, script = tmp_path / "worker.pid", tmp_path / "trainer.py"
+    script.write_text(
+        "import multiprocessing, os, pathlib, sys, time\n"
+        "from mambaglue_loc.train.data import die_with_parent\n"
+        "def work(path):\n"
+        "    pathlib.Path(path).write_text(str(os.getpid()))\n"
+        "    time.sleep(60)\n"
+        "if __name__ == '__main__':\n"
+        "    with multiprocessing.get_context('spawn').Pool(1, die_with_parent) as pool:\n"
+        "        pool.apply(work, (sys.argv[1],))\n"
+    )
+    parent = subprocess.Popen([sys.executable, str(script), str(pid_file)])
+    deadline = time.monotonic() + 60
+    while not (pid_file.exists() and pid_file.read_text()):
+        assert time.monotonic() < deadline and parent.poll() is None
+        time.sleep(0.1)
+    worker = int(pid_file.read_text())
+    parent.kill()
+    parent.wait()
+    while time.monotonic() < deadline:
+        try:
+            state = Path(f"/proc/{worker}/stat").read_text().split()[2]
+        except FileNotFoundError:
+            return
+        if state == "Z":
+            return  # ended, not yet reaped
+        time.sleep(0.1)
+    os.kill(worker, signal.SIGKILL)
+    raise AssertionError("the cache worker outlived its trainer")

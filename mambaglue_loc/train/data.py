@@ -16,9 +16,12 @@ fit what users extract.
 
 from __future__ import annotations
 
+import ctypes
 import hashlib
 import logging
 import os
+import signal
+import sys
 from pathlib import Path
 
 import cv2
@@ -484,5 +487,13 @@ def build_caches(conf: dict, kinds: list[str], workers: int) -> None:
         return
     import multiprocessing
 
-    with multiprocessing.get_context("spawn").Pool(workers) as pool:
+    with multiprocessing.get_context("spawn").Pool(workers, die_with_parent) as pool:
         list(pool.imap(_build_shard, jobs))
+
+
+def die_with_parent() -> None:
+    """A pool worker's initializer: on Linux the worker gets SIGTERM when the process that
+    started it dies. Without it a killed trainer left its cache workers running, holding the
+    shards' file locks, and the next `--resume` failed to open them."""
+    if sys.platform.startswith("linux"):
+        ctypes.CDLL(None, use_errno=True).prctl(1, signal.SIGTERM)  # 1: PR_SET_PDEATHSIG
