@@ -66,22 +66,6 @@ def find_reference_model(dataset: Path) -> Path:
 
 
 def run(
-    matcher: str, dataset: Path | None = None, outputs: Path | None = None, **options: Any
-) -> dict[str, Any]:
-    """Run the whole flow (`_run`: its options and what it returns) holding the lock of the
-    outputs folder: a second run on the same folder stops at once, naming the running one."""
-    conf = merge(load_preset("pipelines", "aachen"), options.get("conf"))
-    if dataset is not None:
-        find_reference_model(Path(dataset))  # a wrong folder fails before any output
-    if matcher in matcher_confs:  # so does a matcher without weights for the features
-        matcher_for(matcher, options.get("extractor") or conf["extractor"])
-    outputs = Path(outputs if outputs is not None else conf["outputs"])
-    outputs.mkdir(parents=True, exist_ok=True)
-    with locked(outputs):
-        return _run(matcher, dataset, outputs, **options)
-
-
-def _run(
     matcher: str,
     dataset: Path | None = None,
     outputs: Path | None = None,
@@ -89,19 +73,17 @@ def _run(
     extractor: str | None = None,
     num_covis: int | None = None,
     num_loc: int | None = None,
-    visualize: bool = False,
-    ply: bool = False,
-    report: bool = False,
     ray: str | None = None,
     workers: int | None = None,
     conf: dict[str, Any] | None = None,
+    **options: Any,
 ) -> dict[str, Any]:
-    """Run the whole flow; returns the paths it wrote, the timings and (synthetic) the recall.
-
-    Extraction, matching and localization run on `workers` threads (default: one per core),
-    or with `ray` (an address or "local", docs/scaling.md) on Ray actors over one connection;
-    triangulation stays here, in pycolmap.
-    """
+    """Run the whole flow (`_run`: what it returns) holding the lock of the outputs folder: a
+    second run on the same folder stops at once, naming the running one. A wrong dataset
+    folder, matcher or extractor fails before any output, and so does a matcher without
+    weights for the features."""
+    if dataset is not None:
+        find_reference_model(Path(dataset))
     conf = merge(load_preset("pipelines", "aachen"), conf)
     overrides = {"extractor": extractor, "num_covis": num_covis, "num_loc": num_loc}
     overrides.update({"ray": ray, "workers": workers})
@@ -113,6 +95,27 @@ def _run(
     conf["matching"] = matcher_for(matcher, conf["extractor"])  # e.g. mambaglue's ALIKED weights
     outputs = Path(outputs if outputs is not None else conf["outputs"])
     outputs.mkdir(parents=True, exist_ok=True)
+    with locked(outputs):
+        return _run(matcher, dataset, outputs, conf, **options)
+
+
+def _run(
+    matcher: str,
+    dataset: Path | None,
+    outputs: Path,
+    conf: dict[str, Any],
+    *,
+    visualize: bool = False,
+    ply: bool = False,
+    report: bool = False,
+) -> dict[str, Any]:
+    """Run the whole flow on `run`'s checked conf; returns the paths it wrote, the timings and
+    (synthetic) the recall.
+
+    Extraction, matching and localization run on `workers` threads (default: one per core),
+    or with `ray` (an address or "local", docs/scaling.md) on Ray actors over one connection;
+    triangulation stays here, in pycolmap.
+    """
     timings: dict[str, float] = {}
     start = time.perf_counter()
     with distributed.connect(conf["ray"], workers=conf["workers"]):
