@@ -60,8 +60,10 @@ def _kernel(head_size: int):
     one): until it has, head size 64 takes int8 on every CPU that has VNNI, else fp32. The fp32
     kernel runs on the calling thread and is 1.1-1.2x PyTorch's on one: on more threads
     PyTorch's, which splits the heads over them, is faster."""
-    kernel = native.attention("int8") or native.attention("fp32") if head_size == 64 else None
-    kernel = kernel or native.attention()
+    if head_size == 64:
+        kernel = native.attention("int8") or native.attention("fp32")
+    else:
+        kernel = native.attention()
     if kernel is not None and kernel is native.attention("fp32") and torch.get_num_threads() > 1:
         return None
     return kernel

@@ -533,7 +533,7 @@ class MatchAssignment(nn.Module):
         added along the way. The same sums in another order (tests compare); at 2,048
         keypoints a third less time than the full assignment (docs/latency.md). On the CPU
         without autograd the native kernel takes the maxima from three sweeps of the
-        similarity (`assignment_kernel.c`: 12 against 54 ms at 2,048 x 2,048).
+        similarity (`assignment_kernel.c`: 12.7 against 54 ms at 2,048 x 2,048).
         """
         sim, z0, z1 = self._similarity(x0, x1, mask0, mask1)
         certainty0, certainty1 = F.logsigmoid(z0), F.logsigmoid(z1).transpose(1, 2)

@@ -145,6 +145,7 @@ def _library() -> ctypes.CDLL | None:
         return _load()
 
 
+@functools.cache
 def assignment_maxima():
     """The row and column maxima of the match assignment `f(sim, c0, c1, values0, indices0,
     values1, indices1, batch, M, N, work) -> 0` (see assignment_kernel.c), or None: no
@@ -238,5 +239,5 @@ def paths() -> str:
 
 def clear() -> None:
     """Forget the decisions: the next call builds or loads again (tests)."""
-    for cached in (_load, mamba_branch, attention, openmp):
+    for cached in (_load, mamba_branch, attention, assignment_maxima, openmp):
         cached.cache_clear()
