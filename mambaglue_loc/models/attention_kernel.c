@@ -1,5 +1,6 @@
-/* Softmax attention with reduced-precision dot products, for CPU inference: bf16 on CPUs with
-   AVX-512-BF16, int8 on CPUs with AVX-512-VNNI but not BF16, fp32 (no rounding) on CPUs with AVX2 only.
+/* Softmax attention for CPU inference, with reduced-precision dot products where the CPU has
+   them: bf16 on CPUs with AVX-512-BF16, int8 on CPUs with AVX-512-VNNI but not BF16; fp32 (no
+   rounding) on CPUs with AVX2 only.
 
    Why it exists: at 2,048 keypoints the fused fp32 attention kernel of PyTorch is most of a
    pair's time, and on these CPUs a bf16 dot product (vdpbf16ps: two products per fp32 lane)
@@ -12,7 +13,7 @@
    numerators (in [0, 1]) are rounded to multiples of 1/255 for the int32 product with v; the
    denominator is the sum of the rounded numerators, so the weights still sum to 1.
    fp32 (AVX2 + FMA, for CPUs without AVX-512): nothing rounded; at head size 32 PyTorch's fused
-   kernel runs its products through MKL at about 60% of the FMA peak, and these blocks of 4
+   kernel runs its products through MKL at about 60% of the FMA peak, and these blocks of 6
    queries x 16 keys in registers reach more. (int16 products, vpmaddwd, do no more products a
    cycle than fp32 FMAs on AMD Zen 3: measured, not kept.)
    native.py compiles this file with -O3 -ffast-math -march=native; a function whose
@@ -46,14 +47,15 @@
 
 #if defined(BF16_KERNEL) || defined(INT8_KERNEL) || defined(FP32_KERNEL)
 #include <immintrin.h>
+
+/* n keys padded to whole blocks of `block` keys. */
+static long padded_keys(long n, long block)
+{
+    return (n + block - 1) / block * block;
+}
 #endif
 
 #if defined(BF16_KERNEL) || defined(INT8_KERNEL)
-
-static long padded_keys(long n)
-{
-    return (n + KEYS - 1) / KEYS * KEYS;
-}
 
 /* The lanes of a vector of 16 keys that are among the n real ones, given n - first key. */
 static inline __mmask16 keys_mask(long left)
@@ -101,7 +103,7 @@ static inline uint32_t pair(float lo, float hi)
 
 static size_t bf16_work(long n, long dim)
 {
-    const long padded = padded_keys(n);
+    const long padded = padded_keys(n, KEYS);
     return sizeof(uint32_t) * (dim / 2 * padded + padded / 2 * dim) +
            (sizeof(float) + sizeof(uint16_t)) * ROWS * padded;
 }
@@ -112,7 +114,7 @@ static size_t bf16_work(long n, long dim)
 static void bf16_slice(const float *restrict q, const float *restrict k, const float *restrict v,
                        float *restrict out, long m, long n, long dim, float scale, void *work)
 {
-    const long padded = padded_keys(n), pairs = dim / 2;
+    const long padded = padded_keys(n, KEYS), pairs = dim / 2;
     uint32_t *restrict kp = work;
     uint32_t *restrict vp = kp + pairs * padded;
     float *restrict s = (float *)(vp + padded / 2 * dim);
@@ -241,7 +243,7 @@ static inline __m128i narrow(__m512i x)
 
 static size_t int8_work(long n, long dim)
 {
-    const long padded = padded_keys(n);
+    const long padded = padded_keys(n, KEYS);
     return (size_t)2 * padded * dim + sizeof(float) * (padded + dim) +
            (sizeof(float) + sizeof(uint8_t)) * ROWS * padded;
 }
@@ -254,7 +256,7 @@ static size_t int8_work(long n, long dim)
 static void int8_slice(const float *restrict q, const float *restrict k, const float *restrict v,
                        float *restrict out, long m, long n, long dim, float scale, void *work)
 {
-    const long padded = padded_keys(n), groups = dim / 4;
+    const long padded = padded_keys(n, KEYS), groups = dim / 4;
     uint8_t *restrict kq = work;
     int8_t *restrict vq = (int8_t *)(kq + padded * dim);
     float *restrict ks = (float *)(vq + padded * dim);
@@ -451,7 +453,7 @@ static inline void in_registers(__m256 *a, __m256 *b)
 
 static size_t fp32_work(long n, long dim)
 {
-    const long padded = (n + KEYS8 - 1) / KEYS8 * KEYS8;
+    const long padded = padded_keys(n, KEYS8);
     return sizeof(float) * (padded * dim + 2 * ROWS8 * padded);
 }
 
@@ -462,7 +464,7 @@ static size_t fp32_work(long n, long dim)
 static void fp32_slice(const float *restrict q, const float *restrict k, const float *restrict v,
                        float *restrict out, long m, long n, long dim, float scale, void *work)
 {
-    const long padded = (n + KEYS8 - 1) / KEYS8 * KEYS8;
+    const long padded = padded_keys(n, KEYS8);
     float *restrict kt = work;
     float *restrict s = kt + padded * dim;
     float *restrict p = s + ROWS8 * padded;
