@@ -406,13 +406,10 @@ def cpu_paths() -> str:
 
 
 def cpu_flags() -> str:
-    """The vector and matrix instruction sets of this CPU that the kernels care about."""
-    try:
-        with open("/proc/cpuinfo") as f:
-            lines = (line for line in f if line.startswith("flags"))
-            flags = next(lines, ":").split(":", 1)[1].split()
-    except OSError:
-        flags = []
+    """The vector and matrix instruction sets of this CPU that the kernels care about (from the
+    flags line our kernels' build is keyed by)."""
+    line = native._cpu()
+    flags = line.split(":", 1)[1].split() if ":" in line else []
     wanted = ("avx2", "fma", "avx512f", "avx512_vnni", "avx512_bf16", "amx_bf16", "amx_tile")
     return " ".join(flag for flag in wanted if flag in flags) or platform.machine()
 

@@ -169,7 +169,7 @@ def render_report(result: dict, command: str, info: dict) -> str:
     lines = [
         "## Learned features on the CPU: extraction, and LightGlue ours vs kornia's",
         "",
-        f"Command: `{command}`. Machine: {machine}; CPU flags: {result['cpu_flags']}.",
+        f"Command: `{command}`. Machine: {machine}.",
         "",
         f"Matching: {result['num_pairs']} pairs of a real photograph (matplotlib's "
         f"grace_hopper.jpg, 512 x 600) and homographies of it, ALIKED's {result['keypoints']} "
@@ -204,15 +204,6 @@ def render_report(result: dict, command: str, info: dict) -> str:
     return "\n".join(lines)
 
 
-def cpu_flags() -> str:
-    try:
-        flags = set(Path("/proc/cpuinfo").read_text().split())
-    except OSError:
-        return "unknown"
-    wanted = ("avx2", "avx512f", "avx512_vnni", "avx512_bf16", "amx_bf16")
-    return ", ".join(f for f in wanted if f in flags) or "none of avx2 / avx512"
-
-
 def run(
     output: Path, keypoints: int = 2048, num_pairs: int = 3, repeats: int = 11, command: str = ""
 ) -> Path:
@@ -220,7 +211,6 @@ def run(
         "keypoints": keypoints,
         "num_pairs": num_pairs,
         "repeats": repeats,
-        "cpu_flags": cpu_flags(),
         "matching": benchmark_matching(photo_pairs(num_pairs, keypoints), repeats),
         "extraction": benchmark_extraction(repeats),
     }
