@@ -17,6 +17,7 @@ def test_flops_from_shapes():
     assert operations.flops("aten::_scaled_dot_product_flash_attention_for_cpu", [q, k, v]) == (
         expected
     )
+    assert operations.flops("mambaglue::attention 4x1024x900x64", []) == expected  # our kernel
     assert operations.flops("aten::bmm", [[2, 10, 8], [2, 8, 6]]) == 2 * 2 * 10 * 8 * 6
     assert operations.flops("aten::gelu", [[10, 10]]) == 0
 
